@@ -1,0 +1,1 @@
+"""Ethernet-style robot-controller emulator (UDP) and the independent cell monitor."""

@@ -1,0 +1,1 @@
+"""Launch and data: the process supervisor, workcell and job files, Zenoh configs."""
