@@ -1,0 +1,752 @@
+"""The Local Planner: per period, per robot — trajectory sample → collision rows → one-step QP.
+
+This is the real-time stepper shared by the lockstep simulation (:mod:`multiflex_core.sim`)
+and the RT local-planner process (``services/local_planner``). Its shape follows
+CONVENTIONS.md: a configured object with reusable input/output buffers,
+``update(inp, out) -> StepStatus``; everything it touches is allocated at construction.
+
+Per period k and robot i (period T):
+
+1. Trajectory generation (:mod:`multiflex_core.trajectory`): the active plan's LSPB
+   trajectory is sampled at its own time τ to give the desired ``q_d``, ``q̇_d``. τ
+   advances by ``s·T`` with a lag factor ``s ∈ [0, 1]`` that falls to 0 when the robot
+   lags the reference by more than ``lag_stop_rad`` (it was held back by a collision
+   constraint): the reference waits for the robot instead of running away from it. In a
+   reactive motion ``s`` is also capped by the distance to the nearest other robot
+   (``slow_distance_m``): two arms closing at full speed could not brake inside the
+   collision barrier, so the reference slows down before the barrier has to act.
+2. Collision rows, when the sub-task is reactive (Idle, RM, park): for every closest
+   point pair within ``d_react`` between robot i's capsules and (a) every other robot's
+   capsules (v_r = that robot's point velocity J_j(p)·q̇_j), (b) the static objects
+   (v_r = 0), the paper's constraint
+
+       d̂ᵀ J(q) q̇[k+1] ≤ d̂ᵀ v_r − α·log((d_react − ‖d‖)/(d_react − d_eq)),
+
+   with d̂ the unit vector from the robot's point to the object's point. The
+   ``max_rows`` closest pairs are kept.
+3. Trajectory optimization (:mod:`multiflex_core.local_qp`): the one-step QP gives
+   q̇[k+1]; the command is ``q[k+1] = q[k] + q̇[k+1]·T``.
+
+The stepper integrates its own commanded state (q[k], q̇[k]) — the controller receives
+exactly what the QP planned, so velocity and acceleration limits hold for the setpoint
+stream — and re-synchronizes from the measured state when asked (start, restart, fault).
+
+Never raises: an unexpected exception in a robot's step is caught at one boundary,
+that robot's command decelerates within its acceleration limits, the fault is counted.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
+
+import numba
+import numpy as np
+from numpy.typing import NDArray
+
+from .local_qp import LocalQP, LocalQPConfig, QPStatus
+from .trajectory import Trajectory, plan_lspb
+
+if TYPE_CHECKING:  # pragma: no cover
+    from .geometry import StaticObstacles
+    from .robot import RobotModel
+
+__all__ = [
+    "ActivePlan",
+    "LocalPlanner",
+    "LocalPlannerConfig",
+    "LocalPlannerInput",
+    "LocalPlannerOutput",
+    "RobotPhase",
+    "StepStatus",
+]
+
+
+class StepStatus(enum.IntEnum):
+    """Outcome of one period (negative values are faults)."""
+
+    OK = 0
+    QP_FALLBACK = 1  # at least one robot's QP failed and decelerated instead
+    FAULT = -1  # an unexpected exception was caught; affected robots decelerate
+
+
+class RobotPhase(enum.IntEnum):
+    """What a robot's local planner is doing."""
+
+    HOLD = 0  # no plan: hold the commanded pose (reactive)
+    MOVING = 1
+    DONE = 2  # plan finished; holding its end (reactive if the plan was)
+    FAULT = -1
+
+
+@dataclass(frozen=True, slots=True)
+class LocalPlannerConfig:
+    """Local-planner settings (documented defaults; the cell's ``[local_planner]`` overrides).
+
+    Attributes:
+        period_s: period T [s].
+        kp, kd: PD gains of the QP objective [1/s²], [1/s].
+        eps: ε of H = diag(ε·1, 1).
+        alpha: collision-constraint gain α [m/s].
+        d_react: distance below which a pair gets a row [m].
+        d_eq: equilibrium distance [m].
+        mu: clearance tolerance μ (violation below d_eq − μ) [m].
+        max_rows: collision rows per robot per period.
+        goal_tol_rad: the end of a motion is reached within this [rad] (∞-norm) ...
+        settle_dq: ... and with joint speeds below this [rad/s].
+        lag_start_rad, lag_stop_rad: reference time scaling (see module docstring).
+        slow_distance_m: below this robot–robot distance the reference of a reactive motion
+            is slowed, linearly down to ``slow_min_scale`` at d_eq (speed and separation:
+            an arm at full speed cannot brake inside d_react). 0 disables it.
+        slow_min_scale: the slowest reference scale near another robot.
+    """
+
+    period_s: float = 0.004
+    kp: float = 1250.0
+    kd: float = 100.0
+    eps: float = 1e-4
+    alpha: float = 0.4
+    d_react: float = 0.30
+    d_eq: float = 0.04
+    mu: float = 0.005
+    max_rows: int = 24
+    goal_tol_rad: float = 2e-3
+    settle_dq: float = 0.05
+    lag_start_rad: float = 0.03
+    lag_stop_rad: float = 0.15
+    slow_distance_m: float = 0.45
+    slow_min_scale: float = 0.3
+
+    @classmethod
+    def from_mapping(cls, m: dict[str, object] | None) -> LocalPlannerConfig:
+        """Build from a cell's ``[local_planner]`` table (``period_ms`` accepted)."""
+        kw: dict[str, object] = {}
+        names = set(cls.__dataclass_fields__)
+        for k, v in (m or {}).items():
+            if k == "period_ms":
+                kw["period_s"] = float(v) / 1000.0  # type: ignore[arg-type]
+            elif k in names:
+                kw[k] = v
+        return cls(**kw)  # type: ignore[arg-type]
+
+    def qp_config(self) -> LocalQPConfig:
+        return LocalQPConfig(
+            period_s=self.period_s,
+            kp=self.kp,
+            kd=self.kd,
+            eps=self.eps,
+            alpha=self.alpha,
+            d_react=self.d_react,
+            d_eq=self.d_eq,
+            max_rows=self.max_rows,
+        )
+
+
+@dataclass(slots=True)
+class ActivePlan:
+    """A plan being executed by one robot (built outside the hot path by ``set_plan``)."""
+
+    seq: int
+    trajectory: Trajectory
+    q_end: NDArray[np.float64]
+    reactive: bool
+    duration_s: float  # Idle / NMA duration; NRM dwell
+    hold_only: bool  # a Wait hold: never reports done
+
+
+@dataclass(slots=True)
+class LocalPlannerInput:
+    """Per-period input (reused). ``q``/``dq``: measured state (R, 6), used on resync."""
+
+    t: float
+    q: NDArray[np.float64]
+    dq: NDArray[np.float64]
+
+    @classmethod
+    def zeros(cls, n_robots: int) -> LocalPlannerInput:
+        return cls(0.0, np.zeros((n_robots, 6)), np.zeros((n_robots, 6)))
+
+
+@dataclass(slots=True)
+class LocalPlannerOutput:
+    """Per-period output (reused).
+
+    Attributes:
+        q_cmd, dq_cmd: commanded state (R, 6).
+        qp_status: per robot :class:`QPStatus` value.
+        phase: per robot :class:`RobotPhase` value.
+        done_seq: per robot, the seq of a plan that finished this period (0: none).
+        progress: per robot, fraction of the active plan's reference time.
+        min_distance: per robot, smallest distance to anything seen this period [m].
+        n_rows: per robot, collision rows used.
+    """
+
+    q_cmd: NDArray[np.float64]
+    dq_cmd: NDArray[np.float64]
+    qp_status: NDArray[np.int64]
+    phase: NDArray[np.int64]
+    done_seq: NDArray[np.int64]
+    progress: NDArray[np.float64]
+    min_distance: NDArray[np.float64]
+    n_rows: NDArray[np.int64]
+
+    @classmethod
+    def zeros(cls, n_robots: int) -> LocalPlannerOutput:
+        return cls(
+            np.zeros((n_robots, 6)),
+            np.zeros((n_robots, 6)),
+            np.zeros(n_robots, dtype=np.int64),
+            np.zeros(n_robots, dtype=np.int64),
+            np.zeros(n_robots, dtype=np.int64),
+            np.zeros(n_robots),
+            np.full(n_robots, np.inf),
+            np.zeros(n_robots, dtype=np.int64),
+        )
+
+
+@numba.njit(cache=True)
+def _collect_pairs(
+    D: NDArray[np.float64],
+    PA: NDArray[np.float64],
+    PB: NDArray[np.float64],
+    NN: NDArray[np.float64],
+    active_a: NDArray[np.bool_],
+    active_b: NDArray[np.bool_],
+    d_react: float,
+    src: int,
+    buf_d: NDArray[np.float64],
+    buf_pa: NDArray[np.float64],
+    buf_pb: NDArray[np.float64],
+    buf_n: NDArray[np.float64],
+    buf_cap: NDArray[np.int64],
+    buf_ocap: NDArray[np.int64],
+    buf_src: NDArray[np.int64],
+    n: int,
+) -> tuple[int, float]:
+    """Append pairs with distance < d_react into the buffers, keeping the closest ones.
+
+    Returns the new count and the smallest distance of all (active) pairs.
+    """
+    cap = buf_d.shape[0]
+    dmin = np.inf
+    na, nb = D.shape
+    for a in range(na):
+        if not active_a[a]:
+            continue
+        for b in range(nb):
+            if not active_b[b]:
+                continue
+            d = D[a, b]
+            if d < dmin:
+                dmin = d
+            if d >= d_react:
+                continue
+            if n < cap:
+                k = n
+                n += 1
+            else:  # replace the farthest kept pair if this one is closer
+                k = 0
+                for j in range(1, cap):
+                    if buf_d[j] > buf_d[k]:
+                        k = j
+                if buf_d[k] <= d:
+                    continue
+            buf_d[k] = d
+            for c in range(3):
+                buf_pa[k, c] = PA[a, b, c]
+                buf_pb[k, c] = PB[a, b, c]
+                buf_n[k, c] = NN[a, b, c]
+            buf_cap[k] = a
+            buf_ocap[k] = b
+            buf_src[k] = src
+    return n, dmin
+
+
+@numba.njit(cache=True)
+def _assemble_rows(
+    n: int,
+    buf_d: NDArray[np.float64],
+    buf_n: NDArray[np.float64],
+    J: NDArray[np.float64],
+    v_r: NDArray[np.float64],
+    alpha: float,
+    d_react: float,
+    d_eq: float,
+    G: NDArray[np.float64],
+    h: NDArray[np.float64],
+) -> None:
+    """Rows ``G q̇ ≤ h`` of the paper's collision constraint for ``n`` collected pairs.
+
+    d̂ = −n, with n the unit normal from the object to the robot's point that the geometry
+    kernels return (well defined at contact and in penetration, unlike the point difference).
+    """
+    max_log = 3.0  # bounds the demanded separation speed when deep inside d_eq
+    for k in range(n):
+        dx = -buf_n[k, 0]
+        dy = -buf_n[k, 1]
+        dz = -buf_n[k, 2]
+        ratio = (d_react - buf_d[k]) / (d_react - d_eq)
+        lg = math.log(ratio)
+        if lg > max_log:
+            lg = max_log
+        for j in range(6):
+            G[k, j] = dx * J[k, 0, j] + dy * J[k, 1, j] + dz * J[k, 2, j]
+        h[k] = dx * v_r[k, 0] + dy * v_r[k, 1] + dz * v_r[k, 2] - alpha * lg
+
+
+@numba.njit(cache=True)
+def _relax_rows(
+    n: int,
+    G: NDArray[np.float64],
+    h: NDArray[np.float64],
+    q: NDArray[np.float64],
+    dq: NDArray[np.float64],
+    q_min: NDArray[np.float64],
+    q_max: NDArray[np.float64],
+    dq_max: NDArray[np.float64],
+    ddq_max: NDArray[np.float64],
+    T: float,
+    margin: float,
+) -> int:
+    """Keep the QP feasible: no row may exclude the full-braking command.
+
+    Let ``x_b`` be joint-wise full braking, ``q̇ − clip(q̇, ±q̈_max T)``, clipped into the
+    QP's box on q̇[k+1]. A row that asks for more separation speed than ``x_b`` gives (the
+    robot comes in faster than it can stop, or another robot pushes in) is lowered to
+    ``G_k·x_b + margin``. Then ``x_b`` satisfies every row at once, so the QP is always
+    feasible and never does worse than braking; rows that ``x_b`` already satisfies are
+    unchanged. Returns the number of rows relaxed.
+    """
+    relaxed = 0
+    xb = np.empty(6)
+    for j in range(6):
+        a = ddq_max[j] * T
+        v = dq[j]
+        x = v - (a if v > a else (-a if v < -a else v))
+        lo = max(-dq_max[j], v - a, (q_min[j] - q[j]) / T)
+        hi = min(dq_max[j], v + a, (q_max[j] - q[j]) / T)
+        if lo > hi:
+            lo = hi
+        xb[j] = lo if x < lo else (hi if x > hi else x)
+    for k in range(n):
+        g = 0.0
+        for j in range(6):
+            g += G[k, j] * xb[j]
+        if h[k] < g + margin:
+            if h[k] < g - 1e-4:
+                relaxed += 1
+            h[k] = g + margin
+    return relaxed
+
+
+@numba.njit(cache=True)
+def _gather_src(
+    n: int,
+    buf_src: NDArray[np.int64],
+    j: int,
+    buf_ocap: NDArray[np.int64],
+    buf_pb: NDArray[np.float64],
+    out_idx: NDArray[np.int64],
+    out_pts: NDArray[np.float64],
+) -> int:
+    """Collect the rows whose object is robot ``j`` (its capsule index and point)."""
+    m = 0
+    for k in range(n):
+        if buf_src[k] == j:
+            out_idx[m] = buf_ocap[k]
+            for c in range(3):
+                out_pts[m, c] = buf_pb[k, c]
+            m += 1
+    return m
+
+
+@numba.njit(cache=True)
+def _scatter_vr(
+    n: int,
+    buf_src: NDArray[np.int64],
+    j: int,
+    Jo: NDArray[np.float64],
+    dq_j: NDArray[np.float64],
+    v_r: NDArray[np.float64],
+) -> None:
+    """v_r[k] = J_j(p_k) · q̇_j for the rows whose object is robot ``j`` (in gather order)."""
+    m = 0
+    for k in range(n):
+        if buf_src[k] == j:
+            for c in range(3):
+                acc = 0.0
+                for i in range(6):
+                    acc += Jo[m, c, i] * dq_j[i]
+                v_r[k, c] = acc
+            m += 1
+
+
+@dataclass(slots=True)
+class _RobotBuffers:
+    qp: LocalQP
+    G: NDArray[np.float64]
+    h: NDArray[np.float64]
+    buf_d: NDArray[np.float64]
+    buf_pa: NDArray[np.float64]
+    buf_pb: NDArray[np.float64]
+    buf_n: NDArray[np.float64]
+    buf_cap: NDArray[np.int64]
+    buf_ocap: NDArray[np.int64]
+    buf_src: NDArray[np.int64]
+    J: NDArray[np.float64]
+    Jo: NDArray[np.float64]
+    v_r: NDArray[np.float64]
+    q_d: NDArray[np.float64]
+    dq_d: NDArray[np.float64]
+    dq_next: NDArray[np.float64]
+    D_static: NDArray[np.float64]
+    PA_static: NDArray[np.float64]
+    PB_static: NDArray[np.float64]
+    N_static: NDArray[np.float64]
+    active_moving: NDArray[np.bool_]
+    tau: float = 0.0
+    d_robot: float = np.inf  # distance to the nearest other robot, last period [m]
+    plan: ActivePlan | None = None
+    phase: int = int(RobotPhase.HOLD)
+    t_done: float = -1.0
+    faults: int = 0
+    fallbacks: int = 0
+    extra: dict[str, float] = field(default_factory=dict)
+
+
+class LocalPlanner:
+    """The per-period stepper for every robot of a cell.
+
+    Args:
+        robots: the robot models (their ``update``/``capsules_cached``/``point_jacobians``
+            are used; each model is owned by this planner while it runs).
+        statics: the cell's static objects.
+        config: settings.
+    """
+
+    def __init__(
+        self,
+        robots: list[RobotModel],
+        statics: StaticObstacles,
+        config: LocalPlannerConfig | None = None,
+    ) -> None:
+        from .geometry import all_pairs_capsule_capsule, all_pairs_capsule_static
+
+        self.cfg = cfg = config or LocalPlannerConfig()
+        self.robots = robots
+        self.names = tuple(r.name for r in robots)
+        self.statics = statics
+        self._pair_cc = all_pairs_capsule_capsule
+        self._pair_cs = all_pairs_capsule_static
+        self.n = len(robots)
+        self.T = cfg.period_s
+        self.q = np.zeros((self.n, 6))  # commanded state q[k]
+        self.dq = np.zeros((self.n, 6))
+        n_static = int(statics.capsule_r.shape[0] + statics.box_half.shape[0])
+        self._n_static = n_static
+        self._static_active = np.ones(max(n_static, 1), dtype=bool)
+        cap = cfg.max_rows
+        self._buf: list[_RobotBuffers] = []
+        for r in robots:
+            nc = r.n_capsules
+            self._buf.append(
+                _RobotBuffers(
+                    qp=LocalQP(cfg.qp_config(), r.q_min, r.q_max, r.dq_max, r.ddq_max),
+                    G=np.zeros((cap, 6)),
+                    h=np.zeros(cap),
+                    buf_d=np.zeros(cap),
+                    buf_pa=np.zeros((cap, 3)),
+                    buf_pb=np.zeros((cap, 3)),
+                    buf_n=np.zeros((cap, 3)),
+                    buf_cap=np.zeros(cap, dtype=np.int64),
+                    buf_ocap=np.zeros(cap, dtype=np.int64),
+                    buf_src=np.zeros(cap, dtype=np.int64),
+                    J=np.zeros((cap, 3, 6)),
+                    Jo=np.zeros((cap, 3, 6)),
+                    v_r=np.zeros((cap, 3)),
+                    q_d=np.zeros(6),
+                    dq_d=np.zeros(6),
+                    dq_next=np.zeros(6),
+                    D_static=np.zeros((nc, max(n_static, 1))),
+                    PA_static=np.zeros((nc, max(n_static, 1), 3)),
+                    PB_static=np.zeros((nc, max(n_static, 1), 3)),
+                    N_static=np.zeros((nc, max(n_static, 1), 3)),
+                    active_moving=np.zeros(nc, dtype=bool),
+                )
+            )
+        # robot-robot pair buffers, one per ordered pair (i, j), i != j
+        self._rr: dict[tuple[int, int], tuple[NDArray[np.float64], ...]] = {}
+        for i, ri in enumerate(robots):
+            for j, rj in enumerate(robots):
+                if i != j:
+                    self._rr[(i, j)] = (
+                        np.zeros((ri.n_capsules, rj.n_capsules)),
+                        np.zeros((ri.n_capsules, rj.n_capsules, 3)),
+                        np.zeros((ri.n_capsules, rj.n_capsules, 3)),
+                        np.zeros((ri.n_capsules, rj.n_capsules, 3)),
+                    )
+        self._pair_list = [(i, j) for i in range(self.n) for j in range(self.n) if i != j]
+        self._caps = [np.zeros((r.n_capsules, 2, 3)) for r in robots]
+        self._g_idx = np.zeros(cap, dtype=np.int64)
+        self._g_pts = np.zeros((cap, 3))
+        self._g_J = np.zeros((cap, 3, 6))
+        from .monitor import structural_static_pairs
+
+        rng = np.random.default_rng(0)
+        self._structural = [
+            structural_static_pairs(r, statics, cfg.d_react, rng) if n_static else np.zeros((r.n_capsules, 1), bool)
+            for r in robots
+        ]
+        self.faults = 0
+        self.cycles = 0
+        self.relaxed_rows = 0
+        self.synced = np.zeros(self.n, dtype=bool)
+
+    # ------------------------------------------------------------------ non-RT entry points
+    def index(self, robot: str) -> int:
+        return self.names.index(robot)
+
+    def resync(self, i: int, q: NDArray[np.float64], dq: NDArray[np.float64] | None = None) -> None:
+        """Take robot i's commanded state from a measurement (start / restart / after fault).
+
+        The velocity is clipped to the robot's limits; the active plan is dropped (hold).
+        """
+        r = self.robots[i]
+        self.q[i] = q
+        self.dq[i] = 0.0 if dq is None else np.clip(dq, -r.dq_max, r.dq_max)
+        b = self._buf[i]
+        b.plan = None
+        b.phase = int(RobotPhase.HOLD)
+        self.synced[i] = True
+
+    def set_plan(
+        self,
+        i: int,
+        seq: int,
+        path: NDArray[np.float64],
+        *,
+        reactive: bool,
+        speed_scale: float = 1.0,
+        duration_s: float = 0.0,
+        hold_only: bool = False,
+    ) -> None:
+        """Start executing a plan on robot i (replaces the active one, from the current state).
+
+        The trajectory starts at the robot's current commanded configuration and velocity
+        (the path's first waypoint is replaced by it), so a replan mid-motion is continuous.
+        This allocates (it builds the trajectory): call it when a plan arrives, not every period.
+        """
+        r = self.robots[i]
+        path = np.asarray(path, dtype=float).reshape(-1, 6)
+        wps = np.vstack([self.q[i][None, :], path[1:] if path.shape[0] > 1 else path])
+        traj = plan_lspb(wps, r.dq_max, r.ddq_max, dq0=self.dq[i].copy(), speed_scale=speed_scale)
+        b = self._buf[i]
+        b.plan = ActivePlan(
+            seq=int(seq),
+            trajectory=traj,
+            q_end=wps[-1].copy(),
+            reactive=bool(reactive),
+            duration_s=float(duration_s),
+            hold_only=bool(hold_only),
+        )
+        b.tau = 0.0
+        b.t_done = -1.0
+        b.phase = int(RobotPhase.MOVING)
+
+    def set_holding(self, i: int, holding: bool) -> None:
+        """The robot grasped (True) or released (False) a part: its capsules change."""
+        self.robots[i].set_holding(holding)
+
+    def active_seq(self, i: int) -> int:
+        p = self._buf[i].plan
+        return p.seq if p is not None else 0
+
+    def counters(self) -> dict[str, int]:
+        return {
+            "cycles": self.cycles,
+            "faults": self.faults,
+            "qp_fallbacks": sum(b.fallbacks for b in self._buf),
+            "relaxed_rows": self.relaxed_rows,
+            "qp_failures": sum(int(sum(b.qp.failures.values())) for b in self._buf),
+        }
+
+    # ------------------------------------------------------------------ hot path
+    def update(self, inp: LocalPlannerInput, out: LocalPlannerOutput) -> StepStatus:
+        """One period for every robot. Never raises."""
+        status = StepStatus.OK
+        self.cycles += 1
+        try:
+            for i, r in enumerate(self.robots):
+                if not self.synced[i]:
+                    self.resync(i, inp.q[i], inp.dq[i])
+                r.update(self.q[i])
+                self._caps[i][:] = r.capsules_cached()
+            for i in range(self.n):
+                st = self._step_robot(i, inp.t, out)
+                if st < 0:
+                    status = StepStatus.FAULT
+                elif st > 0 and status == StepStatus.OK:
+                    status = StepStatus.QP_FALLBACK
+        except Exception:  # the one boundary: decelerate everything
+            self.faults += 1
+            status = StepStatus.FAULT
+            for i in range(self.n):
+                self._decelerate(i, out)
+        return status
+
+    def _decelerate(self, i: int, out: LocalPlannerOutput) -> None:
+        r = self.robots[i]
+        step = r.ddq_max * self.T
+        dq_next = self.dq[i] - np.clip(self.dq[i], -step, step)
+        self.q[i] += dq_next * self.T
+        np.clip(self.q[i], r.q_min, r.q_max, out=self.q[i])
+        self.dq[i] = dq_next
+        out.q_cmd[i] = self.q[i]
+        out.dq_cmd[i] = self.dq[i]
+        out.phase[i] = int(RobotPhase.FAULT)
+        out.qp_status[i] = int(QPStatus.FALLBACK_SOLVER)
+        out.done_seq[i] = 0
+
+    def _step_robot(self, i: int, t: float, out: LocalPlannerOutput) -> int:
+        cfg = self.cfg
+        b = self._buf[i]
+        q = self.q[i]
+        dq = self.dq[i]
+        out.done_seq[i] = 0
+        plan = b.plan
+
+        # 1. reference
+        if plan is None:
+            b.q_d[:] = q
+            b.dq_d[:] = 0.0
+            reactive = True
+            out.progress[i] = 0.0
+        else:
+            plan.trajectory.sample(b.tau, b.q_d, b.dq_d)
+            err = float(np.max(np.abs(b.q_d - q)))
+            if err <= cfg.lag_start_rad:
+                s = 1.0
+            elif err >= cfg.lag_stop_rad:
+                s = 0.0
+            else:
+                s = (cfg.lag_stop_rad - err) / (cfg.lag_stop_rad - cfg.lag_start_rad)
+            if plan.reactive and cfg.slow_distance_m > cfg.d_eq and b.d_robot < cfg.slow_distance_m:
+                sp = (b.d_robot - cfg.d_eq) / (cfg.slow_distance_m - cfg.d_eq)
+                sp = cfg.slow_min_scale if sp < cfg.slow_min_scale else sp
+                if sp < s:
+                    s = sp
+            if s < 1.0:
+                b.dq_d *= s
+            b.tau += s * self.T
+            reactive = plan.reactive
+            dur = plan.trajectory.duration
+            out.progress[i] = 1.0 if dur <= 0.0 else min(1.0, b.tau / dur)
+
+        # 2. collision rows
+        n_rows = 0
+        dmin = np.inf
+        if reactive:
+            n_rows, dmin = self._rows(i)
+        else:
+            dmin = self._min_distance_only(i)
+        out.min_distance[i] = dmin
+        out.n_rows[i] = n_rows
+
+        # 3. QP
+        st = b.qp.solve(q, dq, b.q_d, b.dq_d, b.G, b.h, n_rows, b.dq_next)
+        ret = 0
+        if st < 0:
+            b.fallbacks += 1
+            ret = 1
+        out.qp_status[i] = int(st)
+        q += b.dq_next * self.T
+        dq[:] = b.dq_next
+        out.q_cmd[i] = q
+        out.dq_cmd[i] = dq
+
+        # 4. completion
+        if plan is None:
+            out.phase[i] = int(RobotPhase.HOLD)
+        elif b.phase == int(RobotPhase.MOVING):
+            traj_done = b.tau >= plan.trajectory.duration
+            if plan.hold_only:
+                out.phase[i] = int(RobotPhase.MOVING)
+            elif traj_done and (
+                float(np.max(np.abs(q - plan.q_end))) <= cfg.goal_tol_rad
+                and float(np.max(np.abs(dq))) <= cfg.settle_dq
+            ):
+                if b.t_done < 0.0:
+                    b.t_done = t
+                if t - b.t_done >= plan.duration_s - 1e-9:
+                    b.phase = int(RobotPhase.DONE)
+                    out.done_seq[i] = plan.seq
+            out.phase[i] = b.phase
+        else:
+            out.phase[i] = b.phase
+        return ret
+
+    def _rows(self, i: int) -> tuple[int, float]:
+        cfg = self.cfg
+        b = self._buf[i]
+        r = self.robots[i]
+        caps = self._caps[i]
+        # rows only for capsules that move with the joints (a fixed base has J = 0)
+        np.logical_and(r.capsule_active, ~r.fixed_capsules, out=b.active_moving)
+        n = 0
+        dmin = np.inf
+        for j in range(self.n):
+            if j == i:
+                continue
+            D, PA, PB, NN = self._rr[(i, j)]
+            rj = self.robots[j]
+            self._pair_cc(caps, r.capsule_radius, self._caps[j], rj.capsule_radius, D, PA, PB, NN)
+            n, dm = _collect_pairs(
+                D, PA, PB, NN, b.active_moving, rj.capsule_active, cfg.d_react, j,
+                b.buf_d, b.buf_pa, b.buf_pb, b.buf_n, b.buf_cap, b.buf_ocap, b.buf_src, n,
+            )  # fmt: skip
+            dmin = min(dmin, dm)
+        b.d_robot = dmin
+        if self._n_static:
+            self._pair_cs(caps, r.capsule_radius, self.statics, b.D_static, b.PA_static, b.PB_static, b.N_static)
+            # structural pairs (always within d_react, e.g. the turret over its table) are masked
+            np.copyto(b.D_static, np.inf, where=self._structural[i])
+            n, dm = _collect_pairs(
+                b.D_static, b.PA_static, b.PB_static, b.N_static, b.active_moving, self._static_active,
+                cfg.d_react, -1, b.buf_d, b.buf_pa, b.buf_pb, b.buf_n, b.buf_cap, b.buf_ocap, b.buf_src, n,
+            )  # fmt: skip
+            dmin = min(dmin, dm)
+        if n == 0:
+            return 0, dmin
+        # Jacobians at the robot's points; object velocity at the other robot's points
+        r.point_jacobians(b.buf_cap[:n], b.buf_pa[:n], b.J[:n])
+        b.v_r[:n] = 0.0
+        for j in range(self.n):
+            if j == i:
+                continue
+            m = _gather_src(n, b.buf_src, j, b.buf_ocap, b.buf_pb, self._g_idx, self._g_pts)
+            if m:
+                self.robots[j].point_jacobians(self._g_idx[:m], self._g_pts[:m], self._g_J[:m])
+                _scatter_vr(n, b.buf_src, j, self._g_J, self.dq[j], b.v_r)
+        _assemble_rows(n, b.buf_d, b.buf_n, b.J, b.v_r, cfg.alpha, cfg.d_react, cfg.d_eq, b.G, b.h)
+        self.relaxed_rows += _relax_rows(
+            n, b.G, b.h, self.q[i], self.dq[i], r.q_min, r.q_max, r.dq_max, r.ddq_max, self.T, 1e-6
+        )
+        return n, dmin
+
+    def _min_distance_only(self, i: int) -> float:
+        """Smallest distance to the other robots (non-reactive motion: no rows)."""
+        r = self.robots[i]
+        dmin = np.inf
+        for j in range(self.n):
+            if j == i:
+                continue
+            D, PA, PB, NN = self._rr[(i, j)]
+            rj = self.robots[j]
+            self._pair_cc(self._caps[i], r.capsule_radius, self._caps[j], rj.capsule_radius, D, PA, PB, NN)
+            mask = np.outer(r.capsule_active, rj.capsule_active)
+            if mask.any():
+                dmin = min(dmin, float(D[mask].min()))
+        self._buf[i].d_robot = dmin
+        return dmin

@@ -1,0 +1,159 @@
+"""Local Planner stepper: tracking, reactive avoidance head-on, non-reactive motion, fault boundary."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from multiflex_core.cell import load_cell
+from multiflex_core.geometry import StaticObstacles
+from multiflex_core.local_planner import (
+    LocalPlanner,
+    LocalPlannerConfig,
+    LocalPlannerInput,
+    LocalPlannerOutput,
+    RobotPhase,
+    StepStatus,
+)
+from multiflex_core.plant import PlantParams, PlantState, step
+
+CELL = Path(__file__).resolve().parents[2] / "deploy" / "cells" / "deburr.toml"
+
+
+@pytest.fixture(scope="module")
+def cell():
+    return load_cell(CELL)
+
+
+def _setup(cell, statics=True, **over):
+    robots = cell.build_robots()
+    st = cell.build_statics() if statics else StaticObstacles.empty()
+    cfg = LocalPlannerConfig.from_mapping({**dict(cell.local_planner), **over})
+    lp = LocalPlanner(robots, st, cfg)
+    plants = [PlantState(cell.robot(r.name).home_q()) for r in robots]
+    params = [PlantParams.from_model(r) for r in robots]
+    for i, p in enumerate(plants):
+        lp.resync(i, p.q)
+    return lp, robots, plants, params, cfg
+
+
+def _run(lp, plants, params, cfg, steps, record=None):
+    n = len(plants)
+    inp = LocalPlannerInput.zeros(n)
+    out = LocalPlannerOutput.zeros(n)
+    done = {}
+    t = 0.0
+    for k in range(steps):
+        inp.t = t
+        for i in range(n):
+            inp.q[i] = plants[i].q
+            inp.dq[i] = plants[i].dq
+        st = lp.update(inp, out)
+        assert st in (StepStatus.OK, StepStatus.QP_FALLBACK)
+        for i in range(n):
+            step(plants[i], out.q_cmd[i], cfg.period_s, params[i])
+            if out.done_seq[i]:
+                done.setdefault(i, []).append((int(out.done_seq[i]), t))
+        if record is not None:
+            record(k, t, out)
+        t += cfg.period_s
+    return done
+
+
+def _goal(cell, robot, station, dz, q_seed):
+    T = cell.station(station).pose()
+    T[2, 3] += dz
+    res = robot.ik(T, q_seed)
+    assert res.ok
+    return res.q
+
+
+def test_tracks_an_lspb_trajectory_with_nothing_near(cell):
+    lp, robots, plants, params, cfg = _setup(cell)
+    r = robots[0]
+    q0 = plants[0].q.copy()
+    goal = _goal(cell, r, "brush_r1", 0.08, q0)
+    lp.set_plan(0, 7, np.vstack([q0, goal]), reactive=True)
+    traj = lp._buf[0].plan.trajectory
+    errs, lag = [], []
+
+    def rec(k, t, out):
+        # the reference the stepper tracks is the trajectory at its own (lag-scaled) time
+        qd, dqd = np.zeros(6), np.zeros(6)
+        traj.sample(lp._buf[0].tau, qd, dqd)
+        errs.append(np.max(np.abs(out.q_cmd[0] - qd)))
+        lag.append(t + cfg.period_s - lp._buf[0].tau)
+
+    steps = int((traj.duration + 1.0) / cfg.period_s)
+    done = _run(lp, plants, params, cfg, steps, rec)
+    assert done.get(0) == [(7, done[0][0][1])], "done reported exactly once"
+    assert np.max(np.abs(plants[0].q - goal)) < 5e-3
+    assert max(errs) < 0.05, f"tracking error {max(errs):.4f} rad"
+    assert lag[-1] < 0.1, f"the reference was held back {lag[-1]:.3f} s on a free path"
+    # the commanded stream respects the velocity and acceleration limits
+    assert np.all(np.abs(lp.dq[0]) <= r.dq_max + 1e-9)
+
+
+def test_two_robots_head_on_keep_d_eq_and_settle(cell):
+    lp, robots, plants, params, cfg = _setup(cell)
+    goals = [_goal(cell, r, "wheel", 0.10, plants[i].q) for i, r in enumerate(robots)]
+    for i in range(2):
+        lp.set_plan(i, i + 1, np.vstack([plants[i].q, goals[i]]), reactive=True)
+    dist, speed = [], []
+
+    def rec(k, t, out):
+        dist.append(float(out.min_distance.min()))
+        speed.append(float(np.max(np.abs(lp.dq))))
+
+    _run(lp, plants, params, cfg, 1500, rec)
+    dmin = min(d for d in dist if np.isfinite(d))
+    assert dmin >= cfg.d_eq - cfg.mu, f"came to {dmin:.4f} m < d_eq - mu"
+    assert lp.counters()["qp_fallbacks"] == 0
+    # settled: the last second is nearly still, and the distance does not oscillate
+    tail = int(1.0 / cfg.period_s)
+    assert max(speed[-tail:]) < 0.05
+    d_tail = np.array(dist[-tail:])
+    assert d_tail.max() - d_tail.min() < 0.005
+
+
+def test_non_reactive_motion_has_no_collision_rows(cell):
+    lp, robots, plants, params, cfg = _setup(cell)
+    goal = _goal(cell, robots[0], "feeder", 0.08, plants[0].q)
+    lp.set_plan(0, 3, np.vstack([plants[0].q, goal]), reactive=False)
+    rows = []
+    _run(lp, plants, params, cfg, 200, lambda k, t, out: rows.append(int(out.n_rows[0])))
+    assert max(rows) == 0
+
+
+def test_hold_plan_never_reports_done_and_holds(cell):
+    lp, robots, plants, params, cfg = _setup(cell)
+    q0 = plants[0].q.copy()
+    lp.set_plan(0, 5, q0[None, :], reactive=True, hold_only=True)
+    done = _run(lp, plants, params, cfg, 250)
+    assert 0 not in done
+    assert np.max(np.abs(plants[0].q - q0)) < 1e-6
+
+
+def test_unexpected_exception_becomes_fault_and_decelerates(cell):
+    lp, robots, plants, params, cfg = _setup(cell, statics=False)
+    goal = _goal(cell, robots[0], "brush_r1", 0.08, plants[0].q)
+    lp.set_plan(0, 1, np.vstack([plants[0].q, goal]), reactive=True)
+    _run(lp, plants, params, cfg, 150)  # moving now
+    v0 = lp.dq[0].copy()
+    assert np.max(np.abs(v0)) > 0.1
+
+    def boom(*args):
+        raise RuntimeError("injected")
+
+    lp._pair_cc = boom  # the distance kernel fails inside the period
+    inp = LocalPlannerInput.zeros(2)
+    out = LocalPlannerOutput.zeros(2)
+    st = lp.update(inp, out)
+    assert st == StepStatus.FAULT
+    assert out.phase[0] == int(RobotPhase.FAULT)
+    dv = np.abs(lp.dq[0] - v0)
+    assert np.all(dv <= robots[0].ddq_max * cfg.period_s + 1e-9), "deceleration within limits"
+    assert np.all(np.abs(lp.dq[0]) <= np.abs(v0) + 1e-12)
+    assert lp.counters()["faults"] == 1
