@@ -161,6 +161,7 @@ class CycleReport:
     waits: list[WaitInfo] = field(default_factory=list)
     deadlocks: list[tuple[str, ...]] = field(default_factory=list)
     parked: list[str] = field(default_factory=list)
+    park_reasons: list[str] = field(default_factory=list)
     failed: list[tuple[str, str, int, str]] = field(default_factory=list)  # robot, task, idx, reason
 
 
@@ -210,6 +211,7 @@ class _Slot:
     wait_cycles: int = 0
     hold_sent: bool = False
     parking: bool = False
+    park_requested: bool = False
     body: NDArray[np.bool_] | None = None  # inflated current body
     body_plain: NDArray[np.bool_] | None = None  # body with the roadmap query inflation
 
@@ -289,6 +291,14 @@ class MotionCoordinator:
         s.pending = req
         s.pending_volume = None
         s.hold_sent = False
+
+    def request_park(self, robot: str) -> None:
+        """Send an idle robot to its parking configuration at the next cycle (if still idle)."""
+        self._slots[robot].park_requested = True
+
+    def at_park(self, robot: str, tol_rad: float = 1e-2) -> bool:
+        s = self._slots[robot]
+        return bool(np.max(np.abs(s.q - s.park_q)) <= tol_rad)
 
     def has_pending(self, robot: str) -> bool:
         return self._slots[robot].pending is not None
@@ -379,6 +389,11 @@ class MotionCoordinator:
 
         for name in self._order:
             s = self._slots[name]
+            if s.park_requested:
+                s.park_requested = False
+                if s.pending is None and s.active is None and not s.parking:
+                    self._park(s, rep, reason="idle")
+                continue
             if s.pending is None or s.active is not None or s.parking:
                 continue
             self._try_dispatch(s, rep)
@@ -598,7 +613,7 @@ class MotionCoordinator:
             victim = min(candidates, key=lambda s: (s.priority, s.name))
             self.stats["deadlocks"] += 1
             rep.deadlocks.append(tuple(cyc))
-            if self._park(victim, rep):
+            if self._park(victim, rep, reason="deadlock"):
                 self.stats["deadlocks_resolved"] += 1
             self._wait_graph_age.pop(key, None)
         for key in list(self._wait_graph_age):
@@ -614,10 +629,14 @@ class MotionCoordinator:
                     continue
                 if np.allclose(o.q, o.park_q, atol=1e-3):
                     continue
-                self._park(o, rep)
+                self._park(o, rep, reason="blocking")
 
-    def _park(self, s: _Slot, rep: CycleReport) -> bool:
-        """Send ``s`` to its parking configuration (reactive). Its pending request stays."""
+    def _park(self, s: _Slot, rep: CycleReport, reason: str = "deadlock") -> bool:
+        """Send ``s`` to its parking configuration (reactive). Its pending request stays.
+
+        ``reason``: ``deadlock`` (a wait-for cycle), ``blocking`` (an idle robot others
+        wait for) or ``idle`` (nothing to do: clear the shared workspace).
+        """
         if s.parking or s.in_bundle:
             return False
         if s.active is not None and s.active.kind != SubtaskType.RM:
@@ -640,6 +659,7 @@ class MotionCoordinator:
         s.active_seq = seq
         self.stats["parks"] += 1
         rep.parked.append(s.name)
+        rep.park_reasons.append(reason)
         rep.commands.append(
             PlanCommand(
                 robot=s.name,

@@ -12,9 +12,10 @@ Per period k and robot i (period T):
    advances by ``s·T`` with a lag factor ``s ∈ [0, 1]`` that falls to 0 when the robot
    lags the reference by more than ``lag_stop_rad`` (it was held back by a collision
    constraint): the reference waits for the robot instead of running away from it. In a
-   reactive motion ``s`` is also capped by the distance to the nearest other robot
-   (``slow_distance_m``): two arms closing at full speed could not brake inside the
-   collision barrier, so the reference slows down before the barrier has to act.
+   reactive motion ``s`` is also capped by speed and separation: when a robot–robot pair
+   closes faster than it could stop before d_eq at ``brake_decel_mps2``, the reference
+   slows by that ratio (two arms closing at full speed could not brake inside the
+   collision barrier, so the reference slows down before the barrier has to act).
 2. Collision rows, when the sub-task is reactive (Idle, RM, park): for every closest
    point pair within ``d_react`` between robot i's capsules and (a) every other robot's
    capsules (v_r = that robot's point velocity J_j(p)·q̇_j), (b) the static objects
@@ -22,8 +23,10 @@ Per period k and robot i (period T):
 
        d̂ᵀ J(q) q̇[k+1] ≤ d̂ᵀ v_r − α·log((d_react − ‖d‖)/(d_react − d_eq)),
 
-   with d̂ the unit vector from the robot's point to the object's point. The
-   ``max_rows`` closest pairs are kept.
+   with d̂ the unit vector from the robot's point to the object's point. Robot–robot pairs
+   use ``d_react``; static pairs the shorter ``d_react_static`` (a fixture does not move,
+   and a long barrier would make the robot crawl into every station). The ``max_rows``
+   deepest pairs (relative to their d_react) are kept.
 3. Trajectory optimization (:mod:`multiflex_core.local_qp`): the one-step QP gives
    q̇[k+1]; the command is ``q[k+1] = q[k] + q̇[k+1]·T``.
 
@@ -97,10 +100,16 @@ class LocalPlannerConfig:
         goal_tol_rad: the end of a motion is reached within this [rad] (∞-norm) ...
         settle_dq: ... and with joint speeds below this [rad/s].
         lag_start_rad, lag_stop_rad: reference time scaling (see module docstring).
-        slow_distance_m: below this robot–robot distance the reference of a reactive motion
-            is slowed, linearly down to ``slow_min_scale`` at d_eq (speed and separation:
-            an arm at full speed cannot brake inside d_react). 0 disables it.
-        slow_min_scale: the slowest reference scale near another robot.
+        traj_speed_scale, traj_accel_scale: the reference trajectory is planned within
+            these fractions of the velocity / acceleration limits, so the QP keeps some
+            authority to correct tracking lag (a reference at the limits cannot be caught up).
+        d_react_static: d_react for pairs with static objects [m] (they do not move, so a
+            short barrier suffices; a long one would crawl into every fixture).
+        brake_decel_mps2: speed and separation: when a robot–robot pair closes faster than
+            it could stop before d_eq at this deceleration, the reference of a reactive
+            motion is slowed by the ratio (an arm at full speed cannot brake inside d_react).
+            0 disables it.
+        slow_min_scale: the slowest reference scale it applies.
     """
 
     period_s: float = 0.004
@@ -116,8 +125,11 @@ class LocalPlannerConfig:
     settle_dq: float = 0.05
     lag_start_rad: float = 0.03
     lag_stop_rad: float = 0.15
-    slow_distance_m: float = 0.45
-    slow_min_scale: float = 0.3
+    traj_speed_scale: float = 0.95
+    traj_accel_scale: float = 0.85
+    d_react_static: float = 0.10
+    brake_decel_mps2: float = 3.0
+    slow_min_scale: float = 0.2
 
     @classmethod
     def from_mapping(cls, m: dict[str, object] | None) -> LocalPlannerConfig:
@@ -220,6 +232,7 @@ def _collect_pairs(
     buf_pa: NDArray[np.float64],
     buf_pb: NDArray[np.float64],
     buf_n: NDArray[np.float64],
+    buf_dr: NDArray[np.float64],
     buf_cap: NDArray[np.int64],
     buf_ocap: NDArray[np.int64],
     buf_src: NDArray[np.int64],
@@ -246,12 +259,12 @@ def _collect_pairs(
             if n < cap:
                 k = n
                 n += 1
-            else:  # replace the farthest kept pair if this one is closer
+            else:  # replace the kept pair nearest to its own d_react if this one is deeper
                 k = 0
                 for j in range(1, cap):
-                    if buf_d[j] > buf_d[k]:
+                    if buf_d[j] - buf_dr[j] > buf_d[k] - buf_dr[k]:
                         k = j
-                if buf_d[k] <= d:
+                if buf_d[k] - buf_dr[k] <= d - d_react:
                     continue
             buf_d[k] = d
             for c in range(3):
@@ -261,6 +274,7 @@ def _collect_pairs(
             buf_cap[k] = a
             buf_ocap[k] = b
             buf_src[k] = src
+            buf_dr[k] = d_react
     return n, dmin
 
 
@@ -269,10 +283,10 @@ def _assemble_rows(
     n: int,
     buf_d: NDArray[np.float64],
     buf_n: NDArray[np.float64],
+    buf_dr: NDArray[np.float64],
     J: NDArray[np.float64],
     v_r: NDArray[np.float64],
     alpha: float,
-    d_react: float,
     d_eq: float,
     G: NDArray[np.float64],
     h: NDArray[np.float64],
@@ -287,7 +301,7 @@ def _assemble_rows(
         dx = -buf_n[k, 0]
         dy = -buf_n[k, 1]
         dz = -buf_n[k, 2]
-        ratio = (d_react - buf_d[k]) / (d_react - d_eq)
+        ratio = (buf_dr[k] - buf_d[k]) / (buf_dr[k] - d_eq)
         lg = math.log(ratio)
         if lg > max_log:
             lg = max_log
@@ -342,6 +356,44 @@ def _relax_rows(
 
 
 @numba.njit(cache=True)
+def _closing_speed(
+    n: int,
+    buf_src: NDArray[np.int64],
+    buf_d: NDArray[np.float64],
+    G: NDArray[np.float64],
+    dq: NDArray[np.float64],
+    buf_n: NDArray[np.float64],
+    v_r: NDArray[np.float64],
+    d_eq: float,
+    a_brake: float,
+) -> float:
+    """Reference scale from robot–robot closing speeds (speed and separation monitoring).
+
+    For every robot–robot row, the closing speed ``c = d̂ᵀ(J q̇ − v_r)`` is compared with
+    the speed from which the pair can still stop before d_eq at ``a_brake``,
+    ``v_b = sqrt(2·a_brake·(d − d_eq))``; the result is ``min(1, v_b / c)`` over closing
+    pairs (1 when nothing closes in too fast).
+    """
+    s = 1.0
+    for k in range(n):
+        if buf_src[k] < 0:
+            continue
+        c = 0.0
+        for j in range(6):
+            c += G[k, j] * dq[j]
+        c += buf_n[k, 0] * v_r[k, 0] + buf_n[k, 1] * v_r[k, 1] + buf_n[k, 2] * v_r[k, 2]
+        if c <= 1e-6:
+            continue
+        gap = buf_d[k] - d_eq
+        vb = math.sqrt(2.0 * a_brake * gap) if gap > 0.0 else 0.0
+        if vb < c:
+            r = vb / c
+            if r < s:
+                s = r
+    return s
+
+
+@numba.njit(cache=True)
 def _gather_src(
     n: int,
     buf_src: NDArray[np.int64],
@@ -392,6 +444,7 @@ class _RobotBuffers:
     buf_pa: NDArray[np.float64]
     buf_pb: NDArray[np.float64]
     buf_n: NDArray[np.float64]
+    buf_dr: NDArray[np.float64]
     buf_cap: NDArray[np.int64]
     buf_ocap: NDArray[np.int64]
     buf_src: NDArray[np.int64]
@@ -408,6 +461,7 @@ class _RobotBuffers:
     active_moving: NDArray[np.bool_]
     tau: float = 0.0
     d_robot: float = np.inf  # distance to the nearest other robot, last period [m]
+    closing: float = 1.0  # reference scale from closing speed vs braking distance, last period
     plan: ActivePlan | None = None
     phase: int = int(RobotPhase.HOLD)
     t_done: float = -1.0
@@ -460,6 +514,7 @@ class LocalPlanner:
                     buf_pa=np.zeros((cap, 3)),
                     buf_pb=np.zeros((cap, 3)),
                     buf_n=np.zeros((cap, 3)),
+                    buf_dr=np.zeros(cap),
                     buf_cap=np.zeros(cap, dtype=np.int64),
                     buf_ocap=np.zeros(cap, dtype=np.int64),
                     buf_src=np.zeros(cap, dtype=np.int64),
@@ -496,7 +551,9 @@ class LocalPlanner:
 
         rng = np.random.default_rng(0)
         self._structural = [
-            structural_static_pairs(r, statics, cfg.d_react, rng) if n_static else np.zeros((r.n_capsules, 1), bool)
+            structural_static_pairs(r, statics, cfg.d_react, rng)
+            if n_static
+            else np.zeros((r.n_capsules, 1), bool)
             for r in robots
         ]
         self.faults = 0
@@ -541,7 +598,12 @@ class LocalPlanner:
         r = self.robots[i]
         path = np.asarray(path, dtype=float).reshape(-1, 6)
         wps = np.vstack([self.q[i][None, :], path[1:] if path.shape[0] > 1 else path])
-        traj = plan_lspb(wps, r.dq_max, r.ddq_max, dq0=self.dq[i].copy(), speed_scale=speed_scale)
+        cfg = self.cfg
+        dq_lim = r.dq_max * cfg.traj_speed_scale
+        traj = plan_lspb(
+            wps, dq_lim, r.ddq_max * cfg.traj_accel_scale,
+            dq0=np.clip(self.dq[i], -dq_lim, dq_lim), speed_scale=speed_scale,
+        )  # fmt: skip
         b = self._buf[i]
         b.plan = ActivePlan(
             seq=int(seq),
@@ -632,9 +694,8 @@ class LocalPlanner:
                 s = 0.0
             else:
                 s = (cfg.lag_stop_rad - err) / (cfg.lag_stop_rad - cfg.lag_start_rad)
-            if plan.reactive and cfg.slow_distance_m > cfg.d_eq and b.d_robot < cfg.slow_distance_m:
-                sp = (b.d_robot - cfg.d_eq) / (cfg.slow_distance_m - cfg.d_eq)
-                sp = cfg.slow_min_scale if sp < cfg.slow_min_scale else sp
+            if plan.reactive and cfg.brake_decel_mps2 > 0.0 and b.closing < 1.0:
+                sp = cfg.slow_min_scale if b.closing < cfg.slow_min_scale else b.closing
                 if sp < s:
                     s = sp
             if s < 1.0:
@@ -696,6 +757,7 @@ class LocalPlanner:
         np.logical_and(r.capsule_active, ~r.fixed_capsules, out=b.active_moving)
         n = 0
         dmin = np.inf
+        b.closing = 1.0
         for j in range(self.n):
             if j == i:
                 continue
@@ -704,17 +766,26 @@ class LocalPlanner:
             self._pair_cc(caps, r.capsule_radius, self._caps[j], rj.capsule_radius, D, PA, PB, NN)
             n, dm = _collect_pairs(
                 D, PA, PB, NN, b.active_moving, rj.capsule_active, cfg.d_react, j,
-                b.buf_d, b.buf_pa, b.buf_pb, b.buf_n, b.buf_cap, b.buf_ocap, b.buf_src, n,
+                b.buf_d, b.buf_pa, b.buf_pb, b.buf_n, b.buf_dr, b.buf_cap, b.buf_ocap, b.buf_src, n,
             )  # fmt: skip
             dmin = min(dmin, dm)
         b.d_robot = dmin
         if self._n_static:
-            self._pair_cs(caps, r.capsule_radius, self.statics, b.D_static, b.PA_static, b.PB_static, b.N_static)
+            self._pair_cs(
+                caps,
+                r.capsule_radius,
+                self.statics,
+                b.D_static,
+                b.PA_static,
+                b.PB_static,
+                b.N_static,
+            )
             # structural pairs (always within d_react, e.g. the turret over its table) are masked
             np.copyto(b.D_static, np.inf, where=self._structural[i])
             n, dm = _collect_pairs(
                 b.D_static, b.PA_static, b.PB_static, b.N_static, b.active_moving, self._static_active,
-                cfg.d_react, -1, b.buf_d, b.buf_pa, b.buf_pb, b.buf_n, b.buf_cap, b.buf_ocap, b.buf_src, n,
+                cfg.d_react_static, -1, b.buf_d, b.buf_pa, b.buf_pb, b.buf_n, b.buf_dr, b.buf_cap,
+                b.buf_ocap, b.buf_src, n,
             )  # fmt: skip
             dmin = min(dmin, dm)
         if n == 0:
@@ -729,7 +800,8 @@ class LocalPlanner:
             if m:
                 self.robots[j].point_jacobians(self._g_idx[:m], self._g_pts[:m], self._g_J[:m])
                 _scatter_vr(n, b.buf_src, j, self._g_J, self.dq[j], b.v_r)
-        _assemble_rows(n, b.buf_d, b.buf_n, b.J, b.v_r, cfg.alpha, cfg.d_react, cfg.d_eq, b.G, b.h)
+        _assemble_rows(n, b.buf_d, b.buf_n, b.buf_dr, b.J, b.v_r, cfg.alpha, cfg.d_eq, b.G, b.h)
+        b.closing = _closing_speed(n, b.buf_src, b.buf_d, b.G, self.dq[i], b.buf_n, b.v_r, cfg.d_eq, cfg.brake_decel_mps2)
         self.relaxed_rows += _relax_rows(
             n, b.G, b.h, self.q[i], self.dq[i], r.q_min, r.q_max, r.dq_max, r.ddq_max, self.T, 1e-6
         )
@@ -744,7 +816,9 @@ class LocalPlanner:
                 continue
             D, PA, PB, NN = self._rr[(i, j)]
             rj = self.robots[j]
-            self._pair_cc(self._caps[i], r.capsule_radius, self._caps[j], rj.capsule_radius, D, PA, PB, NN)
+            self._pair_cc(
+                self._caps[i], r.capsule_radius, self._caps[j], rj.capsule_radius, D, PA, PB, NN
+            )
             mask = np.outer(r.capsule_active, rj.capsule_active)
             if mask.any():
                 dmin = min(dmin, float(D[mask].min()))

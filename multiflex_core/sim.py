@@ -1,0 +1,438 @@
+"""Lockstep simulation: the whole cell in one process, in virtual time.
+
+The *same* objects the services run — :class:`~multiflex_core.planner.CellPlanner` (Task
+Planner, Motion Coordinator, Global Planners) and
+:class:`~multiflex_core.local_planner.LocalPlanner` — plus the controller's servo model
+(:mod:`multiflex_core.plant`) and the independent
+:class:`~multiflex_core.monitor.ClearanceMonitor`, advanced by a
+:class:`~multiflex_core.clock.VirtualClock`:
+
+    every period T:   local planner update → plant step per robot → monitor sample
+                      → sub-tasks the local planner finished go back to the planner
+    every cycle:      planner cycle (also right after an event) → new plans to the local planner
+
+Deterministic for a seed: the seed only varies the part arrival times (uniform jitter of
+up to ``arrival_jitter_s`` on each timed event).
+
+The summary (``SimResult.summary``) is a JSON-able dict with at least
+``completed_tasks``, ``total_tasks``, ``skipped_tasks``, ``cycle_time_s``,
+``min_separation_m``, ``min_clearance_m``, ``clearance_violations``, ``deadlock``,
+``deadlocks_resolved``, ``waits``, ``qp_failures``, ``per_robot`` and ``timeline``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from .clock import VirtualClock
+from .coordinator import CoordinatorConfig
+from .local_planner import (
+    LocalPlanner,
+    LocalPlannerConfig,
+    LocalPlannerInput,
+    LocalPlannerOutput,
+    RobotPhase,
+)
+from .monitor import ClearanceMonitor
+from .planner import CellPlanner, PlannerConfig
+from .plant import PlantParams, PlantState, step
+
+if TYPE_CHECKING:  # pragma: no cover
+    from .cell import CellConfig
+    from .global_planner import GlobalPlanner
+    from .robot import RobotModel
+    from .tasks import JobSpec
+
+__all__ = ["SimConfig", "SimResult", "Simulation", "build_global_planners", "interlock_zone_of"]
+
+MODES = ("multiflex", "single", "interlock")
+
+
+@dataclass(frozen=True, slots=True)
+class SimConfig:
+    """Simulation settings.
+
+    Attributes:
+        seed: varies the part arrival times.
+        mode: ``multiflex`` | ``single`` | ``interlock``.
+        robots: robots that run (default: all of the cell; ``single``: the first).
+        period_s: local-planner period (default: the cell's).
+        planner_cycle_s: planning cycle (default: the cell's).
+        arrival_jitter_s: each timed event fires up to this much later [s].
+        max_time_s: give up (``deadlock`` / incomplete) after this much virtual time.
+        servo_tau_s: servo time constant of the controller model.
+        cache_dir: roadmap cache directory.
+    """
+
+    seed: int = 0
+    mode: str = "multiflex"
+    robots: tuple[str, ...] | None = None
+    period_s: float | None = None
+    planner_cycle_s: float | None = None
+    arrival_jitter_s: float = 1.0
+    max_time_s: float = 1200.0
+    servo_tau_s: float = 0.0
+    cache_dir: Path | None = None
+
+
+@dataclass(slots=True)
+class SimResult:
+    summary: dict[str, Any]
+    separation_series: list[tuple[float, float, float]] = field(default_factory=list)
+
+
+def interlock_zone_of(
+    cell: CellConfig,
+) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
+    """The shared zone for the interlock baseline: the cell's ``[planner] interlock_zone``
+    (``{lo = [...], hi = [...]}``) or, by default, the slab between the robot bases
+    (a sixth of their distance on each side of the middle)."""
+    z = cell.planner.get("interlock_zone") if hasattr(cell.planner, "get") else None
+    if isinstance(z, dict) and "lo" in z and "hi" in z:
+        return tuple(float(v) for v in z["lo"]), tuple(float(v) for v in z["hi"])  # type: ignore[return-value]
+    bases = np.array([r.base_xyz for r in cell.robots])
+    mid = bases.mean(axis=0)
+    half = max(0.10, float(np.linalg.norm(bases[0] - bases[-1])) / 6.0) if len(bases) > 1 else 0.2
+    axis = int(np.argmax(np.abs(bases[0] - bases[-1]))) if len(bases) > 1 else 0
+    lo = [-10.0, -10.0, -10.0]
+    hi = [10.0, 10.0, 10.0]
+    lo[axis] = float(mid[axis] - half)
+    hi[axis] = float(mid[axis] + half)
+    return (lo[0], lo[1], lo[2]), (hi[0], hi[1], hi[2])
+
+
+def station_configs(
+    cell: CellConfig,
+    models: dict[str, RobotModel],
+    offsets_z: tuple[float, ...] = (0.0, 0.08, 0.10),
+) -> dict[str, NDArray[np.float64]]:
+    """IK solutions of every station a robot may use (and a few approach heights above it).
+
+    Added to the robots' roadmaps as extra vertices, so goals at the stations connect to the
+    graph with short local edges.
+    """
+    out: dict[str, NDArray[np.float64]] = {}
+    for name, m in models.items():
+        home = cell.robot(name).home_q()
+        qs = [home]
+        for st in cell.stations.values():
+            if st.robots is not None and name not in st.robots:
+                continue
+            for dz in offsets_z:
+                T = st.pose()
+                T[2, 3] += dz
+                res = m.ik(T, home)
+                if res.ok:
+                    qs.append(np.asarray(res.q, dtype=float))
+        out[name] = np.asarray(qs)
+    return out
+
+
+def build_global_planners(
+    cell: CellConfig,
+    models: dict[str, RobotModel],
+    cache_dir: Path | None = None,
+    progress: Callable[[str, int, int], None] | None = None,
+) -> dict[str, GlobalPlanner]:
+    """One Global Planner per robot, with its roadmap loaded from cache or built.
+
+    The roadmaps include the station configurations (:func:`station_configs`).
+    """
+    from .global_planner import planners_for_cell
+
+    ordered = [models[n] for n in cell.robot_names if n in models]
+    return planners_for_cell(
+        cell,
+        ordered,
+        cache_dir=cache_dir,
+        extra_configs=station_configs(cell, models),
+        progress=progress,
+    )
+
+
+class Simulation:
+    """A job on a cell in lockstep virtual time (see the module docstring).
+
+    Args:
+        cell: the cell.
+        job: the validated job.
+        config: settings.
+        planners: prebuilt Global Planners by robot (optional; built / loaded otherwise —
+            pass them to run many seeds without reloading roadmaps).
+    """
+
+    def __init__(
+        self,
+        cell: CellConfig,
+        job: JobSpec,
+        config: SimConfig | None = None,
+        planners: dict[str, GlobalPlanner] | None = None,
+        progress: Callable[[str, int, int], None] | None = None,
+    ) -> None:
+        self.cell = cell
+        self.job = job
+        self.cfg = cfg = config or SimConfig()
+        if cfg.mode not in MODES:
+            raise ValueError(f"unknown mode {cfg.mode!r} (modes: {', '.join(MODES)})")
+        names = list(cfg.robots or cell.robot_names)
+        if cfg.mode == "single":
+            names = names[:1]
+        self.names = tuple(names)
+        lp_cfg = LocalPlannerConfig.from_mapping(dict(cell.local_planner))
+        if cfg.period_s is not None:
+            lp_cfg = replace(lp_cfg, period_s=cfg.period_s)
+        self.lp_cfg = lp_cfg
+        self.T = lp_cfg.period_s
+        cycle = cfg.planner_cycle_s or float(cell.planner.get("cycle_ms", 40.0)) / 1000.0
+        self.cycle_s = max(cycle, self.T)
+
+        statics = cell.build_statics()
+        plan_models = {n: cell.build_robot(n) for n in self.names}
+        lp_models = [cell.build_robot(n) for n in self.names]
+        mon_models = [cell.build_robot(n) for n in self.names]
+        if planners is None:
+            planners = build_global_planners(cell, plan_models, cfg.cache_dir, progress)
+        else:
+            planners = {n: planners[n] for n in self.names}
+            for n in self.names:  # share the planner's model so holding state is consistent
+                plan_models[n] = planners[n].robot
+        self.global_planners = planners
+        park = {n: cell.robot(n).home_q() for n in self.names}
+        prio = {n: cell.robot(n).priority for n in self.names}
+        coord = CoordinatorConfig(
+            inflate_m=float(cell.planner.get("inflate_m", lp_cfg.d_eq + 0.01)),
+            body_inflate_m=float(cell.planner.get("body_inflate_m", lp_cfg.d_eq)),
+            interlock_zone=interlock_zone_of(cell) if cfg.mode == "interlock" else None,
+        )
+        rng = np.random.default_rng(cfg.seed)
+        event_times = {
+            e.name: float(e.at_s)
+            + (float(rng.uniform(0.0, cfg.arrival_jitter_s)) if e.at_s > 0 else 0.0)
+            for e in job.timed_events
+        }
+        self.planner = CellPlanner(
+            job,
+            plan_models,
+            planners,
+            cell.grid(),
+            prio,
+            park,
+            lambda s: cell.station(s).pose(),
+            PlannerConfig(cycle_s=self.cycle_s, mode=cfg.mode, coordinator=coord),
+            event_times=event_times,
+        )
+        self.local = LocalPlanner(lp_models, statics, lp_cfg)
+        self.monitor = ClearanceMonitor(
+            mon_models,
+            statics,
+            lp_cfg.d_eq,
+            lp_cfg.mu,
+            d_react=lp_cfg.d_react,
+            decimate=max(1, int(0.02 / self.T)),
+        )
+        self.plants = [PlantState(park[n].copy()) for n in self.names]
+        self.plant_params = [PlantParams.from_model(m, tau_s=cfg.servo_tau_s) for m in lp_models]
+        self.clock = VirtualClock()
+        self._holding_pending: dict[int, dict[int, bool]] = {i: {} for i in range(len(self.names))}
+
+    def run(self, probe: Callable[[float, Simulation], None] | None = None) -> SimResult:
+        """Run until every task ended, or ``max_time_s``.
+
+        Args:
+            probe: called after every period with (t, self) — for tests and recorders.
+        """
+        n = len(self.names)
+        T = self.T
+        inp = LocalPlannerInput.zeros(n)
+        out = LocalPlannerOutput.zeros(n)
+        for i in range(n):
+            inp.q[i] = self.plants[i].q
+            self.local.resync(i, self.plants[i].q)
+        reactive = np.ones(n, dtype=bool)
+        next_plan = 0.0
+        event_pending = True
+        steps = 0
+        qp_bad = 0
+        overruns = 0
+        max_steps = int(self.cfg.max_time_s / T) + 1
+        t = 0.0
+        while steps < max_steps:
+            t = self.clock.now()
+            if event_pending or t >= next_plan - 1e-12:
+                for i, name in enumerate(self.names):
+                    moving = bool(np.max(np.abs(self.plants[i].dq)) > 1e-3)
+                    self.planner.observe(name, self.plants[i].q, moving)
+                for c in self.planner.cycle(t):
+                    i = self.names.index(c.robot)
+                    self.local.set_plan(
+                        i,
+                        c.seq,
+                        c.path,
+                        reactive=c.reactive,
+                        speed_scale=c.speed_scale,
+                        duration_s=c.duration_s,
+                        hold_only=c.waiting,
+                    )
+                    reactive[i] = c.reactive
+                    if c.holding is not None:
+                        self._holding_pending[i][c.seq] = c.holding
+                if not event_pending:
+                    next_plan += self.cycle_s
+                event_pending = False
+                if self.planner.complete and self.planner.t_complete is not None:
+                    break
+            inp.t = t
+            for i in range(n):
+                inp.q[i] = self.plants[i].q
+                inp.dq[i] = self.plants[i].dq
+            st = self.local.update(inp, out)
+            if st != 0:
+                qp_bad += 1
+            for i in range(n):
+                step(self.plants[i], out.q_cmd[i], T, self.plant_params[i])
+                inp.q[i] = self.plants[i].q
+            self.monitor.update(t + T, inp.q, reactive)
+            self.reactive = reactive
+            t_next = self.clock.advance(T)
+            if probe is not None:
+                probe(t_next, self)
+            steps += 1
+            for i, name in enumerate(self.names):
+                seq = int(out.done_seq[i])
+                if seq:
+                    h = self._holding_pending[i].pop(seq, None)
+                    if h is not None:
+                        self.local.set_holding(i, h)
+                        self.monitor.set_holding(i, h)
+                    self.planner.observe(name, self.plants[i].q, False)
+                    self.planner.on_done(name, seq, t_next)
+                    event_pending = True
+                elif out.phase[i] == int(RobotPhase.FAULT):
+                    self.planner.on_fault(name, "local planner fault", t_next)
+        del overruns
+        t_end = self.clock.now()
+        summary = self.planner.summary(t_end)
+        incomplete = not self.planner.complete
+        counters = self.local.counters()
+        summary.update(
+            {
+                "mode": self.cfg.mode,
+                "seed": self.cfg.seed,
+                "robots": list(self.names),
+                "period_ms": round(self.T * 1000.0, 3),
+                "planner_cycle_ms": round(self.cycle_s * 1000.0, 3),
+                "sim_time_s": round(t_end, 4),
+                "min_separation_m": _finite(self.monitor.min_separation),
+                "min_clearance_m": _finite(self.monitor.min_clearance),
+                "required_clearance_m": round(self.monitor.required, 4),
+                "clearance_violations": int(self.monitor.violations),
+                "separation_violations": int(self.monitor.separation_violations),
+                "static_clearance_violations": int(self.monitor.clearance_violations),
+                "deadlock": bool(incomplete),
+                "incomplete": bool(incomplete),
+                "qp_failures": int(counters["qp_failures"]),
+                "qp_fallbacks": int(counters["qp_fallbacks"]),
+                "local_planner_faults": int(counters["faults"]),
+                "periods": steps,
+                "failures": self.planner.failures,
+            }
+        )
+        series = [(s.t, s.separation, s.clearance) for s in self.monitor.series]
+        return SimResult(summary=summary, separation_series=series)
+
+
+def _finite(x: float) -> float | None:
+    return round(float(x), 5) if np.isfinite(x) else None
+
+
+def makespan_bound(
+    cell: CellConfig,
+    job: JobSpec,
+    robots: tuple[str, ...] | None = None,
+    shared_stations: tuple[str, ...] = ("wheel", "feeder"),
+) -> dict[str, float]:
+    """A lower bound on the makespan from the job's own durations.
+
+    Every task is given its nominal duration on a free cell: each sub-task resolved from
+    where the previous one ended (the part's chain starts at the robot's home), RM moves
+    as rest-to-rest LSPB between configurations, NRM paths at their speed plus dwell,
+    Idle / NMA durations. Motion interference is ignored; the wheel and the feeder are
+    unit-capacity resources (a task whose bundle works at a shared station holds it for
+    the bundle's duration). Returns the bound and its parts::
+
+        work   = Σ task durations / number of robots
+        <st>   = Σ bundle durations at shared station st        (for wheel, feeder)
+        chain  = max over parts (arrival + Σ of the part's task durations)
+        bound  = max(work, wheel, feeder, chain)
+
+    The robot used for each task's nominal duration is the highest-priority one allowed.
+    """
+    from .resolver import Resolver
+    from .tasks import GoalKind, SubtaskType
+    from .trajectory import plan_lspb
+
+    names = list(robots or cell.robot_names)
+    models = {n: cell.build_robot(n) for n in names}
+    resolver = Resolver(models, lambda s: cell.station(s).pose())
+    order = sorted(names, key=lambda n: -cell.robot(n).priority)
+    q_part: dict[int | None, Any] = {}
+    dur: dict[str, float] = {}
+    shared: dict[str, float] = {s: 0.0 for s in shared_stations}
+    part_total: dict[int | None, float] = {}
+    for task in job.tasks:  # declaration order follows each part's chain
+        robot = next((r for r in order if r in task.robots), order[0])
+        m = models[robot]
+        q = q_part.get(task.part, cell.robot(robot).home_q())
+        total = 0.0
+        bundle_station = ""
+        subs = task.resolved_subtasks(robot)
+        for idx in range(len(subs)):
+            req = resolver.resolve(robot, task, idx, q)
+            d = 0.0
+            if req.kind == SubtaskType.RM and req.q_goal is not None:
+                d = plan_lspb(
+                    np.vstack([q, req.q_goal]), m.dq_max, m.ddq_max, speed_scale=req.speed_scale
+                ).duration
+                q = req.q_goal
+            elif req.kind == SubtaskType.NRM and req.path is not None:
+                d = (
+                    plan_lspb(req.path, m.dq_max, m.ddq_max, speed_scale=req.speed_scale).duration
+                    + req.duration_s
+                )
+                q = req.path[-1]
+            else:
+                d = req.duration_s
+            total += d
+            span = next((sp for sp in task.bundles if idx in sp), None)
+            if span is not None:
+                # a bundle works at the station its first Cartesian goal names
+                if idx == span.first:
+                    bundle_station = ""
+                    for k in range(span.first, span.last + 1):
+                        p = subs[k].path
+                        goals = p.goals() if p is not None else ()
+                        if goals and goals[0].kind is GoalKind.STATION:
+                            bundle_station = goals[0].station
+                            break
+                if bundle_station in shared:
+                    shared[bundle_station] += d
+        q_part[task.part] = q
+        dur[task.id] = total
+        part_total[task.part] = part_total.get(task.part, 0.0) + total
+    arrivals: dict[int | None, float] = {}
+    for e in job.timed_events:
+        for p in job.parts:
+            if e.name == f"part_{p.index}_arrived":
+                arrivals[p.index] = float(e.at_s or 0.0)
+    work = sum(dur.values()) / max(1, len(names))
+    chain = max((arrivals.get(p, 0.0) + d for p, d in part_total.items()), default=0.0)
+    out = {"work_s": work, "chain_s": chain}
+    out.update({f"{k}_s": v for k, v in shared.items()})
+    out["bound_s"] = max(out.values())
+    return out
