@@ -23,7 +23,10 @@ Per period k and robot i (period T):
 
        d̂ᵀ J(q) q̇[k+1] ≤ d̂ᵀ v_r − α·log((d_react − ‖d‖)/(d_react − d_eq)),
 
-   with d̂ the unit vector from the robot's point to the object's point. Robot–robot pairs
+   with d̂ the unit vector from the robot's point to the object's point, and d̂ᵀv_r taken
+   as min(d̂ᵀv_r, 0): another robot's approach is answered, its retreat is not used as
+   credit (both robots react; credit for a retreat that stops would leave the pair
+   closing faster than it can brake). Robot–robot pairs
    use ``d_react``; static pairs the shorter ``d_react_static`` (a fixture does not move,
    and a long barrier would make the robot crawl into every station). The ``max_rows``
    deepest pairs (relative to their d_react) are kept.
@@ -116,7 +119,7 @@ class LocalPlannerConfig:
     kp: float = 1250.0
     kd: float = 100.0
     eps: float = 1e-4
-    alpha: float = 0.4
+    alpha: float = 0.45
     d_react: float = 0.30
     d_eq: float = 0.04
     mu: float = 0.005
@@ -307,7 +310,13 @@ def _assemble_rows(
             lg = max_log
         for j in range(6):
             G[k, j] = dx * J[k, 0, j] + dy * J[k, 1, j] + dz * J[k, 2, j]
-        h[k] = dx * v_r[k, 0] + dy * v_r[k, 1] + dz * v_r[k, 2] - alpha * lg
+        # the object's velocity counts when it approaches (d̂ᵀv_r < 0), never as credit when it
+        # retreats: both robots react, and one that is given room by the other's retreat
+        # would otherwise close in faster than it can stop when the other stops.
+        vr = dx * v_r[k, 0] + dy * v_r[k, 1] + dz * v_r[k, 2]
+        if vr > 0.0:
+            vr = 0.0
+        h[k] = vr - alpha * lg
 
 
 @numba.njit(cache=True)
@@ -486,14 +495,22 @@ class LocalPlanner:
         statics: StaticObstacles,
         config: LocalPlannerConfig | None = None,
     ) -> None:
-        from .geometry import all_pairs_capsule_capsule, all_pairs_capsule_static
+        from .geometry import all_pairs_capsule_capsule_kernel, all_pairs_capsule_static_kernel
 
         self.cfg = cfg = config or LocalPlannerConfig()
         self.robots = robots
         self.names = tuple(r.name for r in robots)
         self.statics = statics
-        self._pair_cc = all_pairs_capsule_capsule
-        self._pair_cs = all_pairs_capsule_static
+        # the raw numba kernels (shapes are fixed here at construction, so the checked
+        # wrappers' per-call validation is not needed in the loop)
+        self._pair_cc = all_pairs_capsule_capsule_kernel
+        self._pair_cs = all_pairs_capsule_static_kernel
+        st = statics
+        self._st_arrays = (
+            np.ascontiguousarray(st.capsule_a), np.ascontiguousarray(st.capsule_b),
+            np.ascontiguousarray(st.capsule_r), np.ascontiguousarray(st.box_center),
+            np.ascontiguousarray(st.box_rot), np.ascontiguousarray(st.box_half),
+        )  # fmt: skip
         self.n = len(robots)
         self.T = cfg.period_s
         self.q = np.zeros((self.n, 6))  # commanded state q[k]
@@ -772,13 +789,7 @@ class LocalPlanner:
         b.d_robot = dmin
         if self._n_static:
             self._pair_cs(
-                caps,
-                r.capsule_radius,
-                self.statics,
-                b.D_static,
-                b.PA_static,
-                b.PB_static,
-                b.N_static,
+                caps, r.capsule_radius, *self._st_arrays, b.D_static, b.PA_static, b.PB_static, b.N_static
             )
             # structural pairs (always within d_react, e.g. the turret over its table) are masked
             np.copyto(b.D_static, np.inf, where=self._structural[i])
