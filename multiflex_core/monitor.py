@@ -26,7 +26,12 @@ from typing import TYPE_CHECKING
 import numpy as np
 from numpy.typing import NDArray
 
-from .geometry import capsule_box, capsule_capsule
+from .geometry import (
+    all_pairs_capsule_capsule,
+    all_pairs_capsule_static,
+    capsule_box,
+    capsule_capsule,
+)
 
 if TYPE_CHECKING:  # pragma: no cover
     from .geometry import StaticObstacles
@@ -114,10 +119,20 @@ class ClearanceMonitor:
     _structural: list[NDArray[np.bool_]] = field(default_factory=list)
     _in_sep_violation: bool = False
     _in_clr_violation: bool = False
+    _buf: dict[tuple[int, int], tuple[NDArray[np.float64], ...]] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         rng = np.random.default_rng(self.seed)
         self._structural = [structural_static_pairs(r, self.statics, self.d_react, rng) for r in self.robots]
+        ns = self.statics.capsule_r.shape[0] + self.statics.box_half.shape[0]
+        for i, ri in enumerate(self.robots):
+            for j, rj in enumerate(self.robots):
+                if j > i:
+                    na, nb = ri.n_capsules, rj.n_capsules
+                    self._buf[(i, j)] = (np.zeros((na, nb)), np.zeros((na, nb, 3)), np.zeros((na, nb, 3)))
+            if ns:
+                na = ri.n_capsules
+                self._buf[(i, -1)] = (np.zeros((na, ns)), np.zeros((na, ns, 3)), np.zeros((na, ns, 3)))
 
     @property
     def required(self) -> float:
@@ -127,34 +142,35 @@ class ClearanceMonitor:
         self.robots[i].set_holding(holding)
 
     def distances(self, q: NDArray[np.float64], reactive: NDArray[np.bool_]) -> tuple[float, float]:
-        """(separation, clearance) for measured joints ``q`` (R, 6) and reactive flags (R,)."""
+        """(separation, clearance) for measured joints ``q`` (R, 6) and reactive flags (R,).
+
+        Exact capsule distances (the numba kernels of :mod:`multiflex_core.geometry`), inactive
+        capsules (an empty held-part slot) and structural static pairs left out.
+        """
         caps = [r.capsules(q[i]) for i, r in enumerate(self.robots)]
         sep = float("inf")
-        for i in range(len(self.robots)):
+        n = len(self.robots)
+        for i in range(n):
             ai = np.asarray(self.robots[i].capsule_active, dtype=bool)
-            for j in range(i + 1, len(self.robots)):
+            for j in range(i + 1, n):
                 aj = np.asarray(self.robots[j].capsule_active, dtype=bool)
-                A, B = caps[i][ai], caps[j][aj]
-                na, nb = A.shape[0], B.shape[0]
-                d, _, _ = capsule_capsule(
-                    np.repeat(A[:, 0], nb, axis=0),
-                    np.repeat(A[:, 1], nb, axis=0),
-                    np.repeat(self.robots[i].capsule_radius[ai], nb),
-                    np.tile(B[:, 0], (na, 1)),
-                    np.tile(B[:, 1], (na, 1)),
-                    np.tile(self.robots[j].capsule_radius[aj], na),
-                )
-                sep = min(sep, float(d.min()))
+                D, PA, PB = self._buf[(i, j)]
+                all_pairs_capsule_capsule(
+                    caps[i], np.ascontiguousarray(self.robots[i].capsule_radius),
+                    caps[j], np.ascontiguousarray(self.robots[j].capsule_radius), D, PA, PB,
+                )  # fmt: skip
+                sel = D[np.ix_(ai, aj)]
+                if sel.size:
+                    sep = min(sep, float(sel.min()))
         clr = float("inf")
-        n_static = self.statics.capsule_r.shape[0] + self.statics.box_half.shape[0]
-        if n_static:
-            for i, r in enumerate(self.robots):
-                if not reactive[i]:
-                    continue
-                d = _static_distances(caps[i], r.capsule_radius, self.statics)
-                ok = ~self._structural[i] & np.asarray(r.capsule_active, dtype=bool)[:, None]
-                if ok.any():
-                    clr = min(clr, float(d[ok].min()))
+        for i, r in enumerate(self.robots):
+            if not reactive[i] or (i, -1) not in self._buf:
+                continue
+            D, PA, PB = self._buf[(i, -1)]
+            all_pairs_capsule_static(caps[i], np.ascontiguousarray(r.capsule_radius), self.statics, D, PA, PB)
+            ok = ~self._structural[i] & np.asarray(r.capsule_active, dtype=bool)[:, None]
+            if ok.any():
+                clr = min(clr, float(D[ok].min()))
         return sep, clr
 
     def update(self, t: float, q: NDArray[np.float64], reactive: NDArray[np.bool_]) -> MonitorSample:

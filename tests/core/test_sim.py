@@ -40,7 +40,9 @@ def test_deburr_2_completes_without_violations_and_is_deterministic(cell, planne
     job = load_job(ROOT / "deploy" / "jobs" / "deburr_2.toml", CellInfoView(cell))
     a = _sim(cell, job, planners, seed=3).run().summary
     assert a["completed_tasks"] + a["skipped_tasks"] == a["total_tasks"]
-    assert a["skipped_tasks"] == 0 and not a["deadlock"]
+    assert not a["deadlock"]
+    # no gear is rejected in deburr_2: exactly the discard branch is skipped
+    assert sorted(x["task"] for x in a["skipped"]) == ["discard_1", "discard_2"]
     assert a["clearance_violations"] == 0, a
     assert a["min_separation_m"] >= a["required_clearance_m"]
     types = {e["type"] for e in a["timeline"]}
