@@ -103,6 +103,9 @@ class LocalPlannerConfig:
         goal_tol_rad: the end of a motion is reached within this [rad] (∞-norm) ...
         settle_dq: ... and with joint speeds below this [rad/s].
         lag_start_rad, lag_stop_rad: reference time scaling (see module docstring).
+        lag_start_near_rad, lag_stop_near_rad: the same while another robot is within
+            d_react: the reference waits early instead of letting the PD push into the
+            collision barrier.
         traj_speed_scale, traj_accel_scale: the reference trajectory is planned within
             these fractions of the velocity / acceleration limits, so the QP keeps some
             authority to correct tracking lag (a reference at the limits cannot be caught up).
@@ -126,8 +129,10 @@ class LocalPlannerConfig:
     max_rows: int = 24
     goal_tol_rad: float = 2e-3
     settle_dq: float = 0.05
-    lag_start_rad: float = 0.03
-    lag_stop_rad: float = 0.15
+    lag_start_rad: float = 0.08
+    lag_stop_rad: float = 0.30
+    lag_start_near_rad: float = 0.03
+    lag_stop_near_rad: float = 0.15
     traj_speed_scale: float = 0.95
     traj_accel_scale: float = 0.85
     d_react_static: float = 0.10
@@ -476,6 +481,8 @@ class _RobotBuffers:
     t_done: float = -1.0
     faults: int = 0
     fallbacks: int = 0
+    slow_lag: int = 0  # periods the reference waited for a lagging robot
+    slow_closing: int = 0  # periods the reference was slowed by speed and separation
     extra: dict[str, float] = field(default_factory=dict)
 
 
@@ -648,6 +655,8 @@ class LocalPlanner:
             "faults": self.faults,
             "qp_fallbacks": sum(b.fallbacks for b in self._buf),
             "relaxed_rows": self.relaxed_rows,
+            "slowed_lag_periods": sum(b.slow_lag for b in self._buf),
+            "slowed_closing_periods": sum(b.slow_closing for b in self._buf),
             "qp_failures": sum(int(sum(b.qp.failures.values())) for b in self._buf),
         }
 
@@ -705,16 +714,23 @@ class LocalPlanner:
         else:
             plan.trajectory.sample(b.tau, b.q_d, b.dq_d)
             err = float(np.max(np.abs(b.q_d - q)))
-            if err <= cfg.lag_start_rad:
+            if b.d_robot < cfg.d_react:  # another robot is near: wait early, do not push
+                l0, l1 = cfg.lag_start_near_rad, cfg.lag_stop_near_rad
+            else:
+                l0, l1 = cfg.lag_start_rad, cfg.lag_stop_rad
+            if err <= l0:
                 s = 1.0
-            elif err >= cfg.lag_stop_rad:
+            elif err >= l1:
                 s = 0.0
             else:
-                s = (cfg.lag_stop_rad - err) / (cfg.lag_stop_rad - cfg.lag_start_rad)
+                s = (l1 - err) / (l1 - l0)
+            if s < 1.0:
+                b.slow_lag += 1
             if plan.reactive and cfg.brake_decel_mps2 > 0.0 and b.closing < 1.0:
                 sp = cfg.slow_min_scale if b.closing < cfg.slow_min_scale else b.closing
                 if sp < s:
                     s = sp
+                b.slow_closing += 1
             if s < 1.0:
                 b.dq_d *= s
             b.tau += s * self.T

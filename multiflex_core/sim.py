@@ -339,6 +339,9 @@ class Simulation:
                 "qp_failures": int(counters["qp_failures"]),
                 "qp_fallbacks": int(counters["qp_fallbacks"]),
                 "local_planner_faults": int(counters["faults"]),
+                "relaxed_rows": int(counters["relaxed_rows"]),
+                "slowed_lag_periods": int(counters["slowed_lag_periods"]),
+                "slowed_closing_periods": int(counters["slowed_closing_periods"]),
                 "periods": steps,
                 "failures": self.planner.failures,
             }
