@@ -14,8 +14,8 @@ from multiflex_core.coordinator import (
     WaitReason,
     _find_cycles,
 )
-from multiflex_core.tasks import SubtaskType
 from multiflex_core.roadmap import PlanStatus
+from multiflex_core.tasks import SubtaskType
 from multiflex_core.voxels import VoxelGrid, path_samples, rasterize_capsules
 
 
