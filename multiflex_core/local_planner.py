@@ -161,6 +161,7 @@ class LocalPlannerConfig:
             d_react=self.d_react,
             d_eq=self.d_eq,
             max_rows=self.max_rows,
+            braking_bound=True,
         )
 
 

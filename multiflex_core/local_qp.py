@@ -237,6 +237,9 @@ class LocalQPConfig:
             returns OSQP's solution clipped into the box (accuracy ~ osqp_eps_*).
         feas_tol: primal feasibility tolerance of the exact finish on unit-norm rows [rad/s].
         max_active_set_iter: iteration cap of the exact finish.
+        braking_bound: add the braking-distance bound on joint position (a joint approaching
+            its limit at speed must still be able to stop before it; the paper's one-step
+            bound alone lets the box empty out at speed). Off = exactly the paper's QP.
     """
 
     period_s: float = 0.004
@@ -257,6 +260,7 @@ class LocalQPConfig:
     refine: bool = True
     feas_tol: float = 1e-11
     max_active_set_iter: int = 100
+    braking_bound: bool = False
 
     def __post_init__(self) -> None:
         for name in ("kp", "kd"):
@@ -357,7 +361,7 @@ def _decelerate(q, dq, T, lim, dq_out):  # pragma: no cover - numba
 
 @numba.njit(cache=True)
 def _prepare(
-    q, dq, q_d, dq_d, G, h, n_rows, T, c_scale, lim, gain, vec, Gs, hs, lu, Ax2d, iinfo
+    q, dq, q_d, dq_d, G, h, n_rows, T, c_scale, lim, gain, vec, Gs, hs, lu, Ax2d, iinfo, brake
 ):  # pragma: no cover - numba
     """Build the scaled 6-variable problem (module docstring) into the preallocated buffers.
 
@@ -381,6 +385,18 @@ def _prepare(
         a = lim[3, j] * T
         lj = max(max((lim[0, j] - q[j]) / T, -lim[2, j]), dq[j] - a)
         hj = min(min((lim[1, j] - q[j]) / T, lim[2, j]), dq[j] + a)
+        if brake:
+            # braking-distance bound: from q[k+1] the joint must still stop before its limit,
+            # v <= B(D) = a·(−T/2 + sqrt(T²/4 + 2D/a)) with D the room left (the inverse of
+            # D = v²/(2a) + vT/2 for discrete braking); never tighter than full braking.
+            am = lim[3, j]
+            m = 0.125 * am * T * T  # the last, fractional braking step
+            d_hi = lim[1, j] - q[j] - m
+            d_lo = q[j] - lim[0, j] - m
+            b_hi = am * (-0.5 * T + math.sqrt(0.25 * T * T + 2.0 * max(d_hi, 0.0) / am))
+            b_lo = am * (-0.5 * T + math.sqrt(0.25 * T * T + 2.0 * max(d_lo, 0.0) / am))
+            hj = min(hj, max(b_hi, dq[j] - a))
+            lj = max(lj, min(-b_lo, dq[j] + a))
         if lj > hj and lj - hj <= _BOX_TOL * (1.0 + abs(hj)):
             lj = hj = 0.5 * (lj + hj)  # a box collapsed to a point, crossed by round-off
         vec[1, j] = lj
@@ -1054,7 +1070,7 @@ class LocalQP:
         vec = self._vec
         code = _prepare(
             q, dq, q_d, dq_d, G, h, n_rows, self._T, self._c_scale, self._lim, self._gain,
-            vec, self._Gs, self._hs, self._lu, self._Ax2d, iinfo,
+            vec, self._Gs, self._hs, self._lu, self._Ax2d, iinfo, self.cfg.braking_bound,
         )  # fmt: skip
         k = int(iinfo[0])
         st.n_rows_used = k

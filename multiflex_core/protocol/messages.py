@@ -513,7 +513,8 @@ class PlanMsg(Message):
             ignores a plan whose ``seq`` is not greater than the last it accepted).
         job_id: the job ('' for a plan outside a job, e.g. go home).
         task_id: the task ('' outside a job).
-        subtask_index: index of the sub-task within its task.
+        subtask_index: index of the sub-task within its task (-1 for a plan outside a
+            task: a retreat to the parking configuration).
         subtask: :class:`SubtaskType`.
         path: waypoints (m, 6) [rad], m ≥ 1, incl. start and goal for RM/NRM; the
             hold pose for Idle / NMA. Joint limits are checked by the receiver.
@@ -524,6 +525,8 @@ class PlanMsg(Message):
         reactive: collision constraints on (Idle, RM) or off (NRM, NMA); see
             :meth:`default_reactive`.
         part_radius_m: held-part capsule radius [m] (0: the description's default).
+        waiting: a hold issued because the robot must Wait (never reports done).
+        park: a retreat to the parking configuration (deadlock resolution / idle).
     """
 
     _ARRAY_FIELDS: ClassVar[frozenset[str]] = frozenset({"path"})
@@ -540,6 +543,8 @@ class PlanMsg(Message):
     holding: bool = False
     reactive: bool = True
     part_radius_m: float = 0.0
+    waiting: bool = False
+    park: bool = False
 
     def __post_init__(self) -> None:
         t = "PlanMsg"
@@ -547,7 +552,7 @@ class PlanMsg(Message):
         self._set("seq", _v_int(t, "seq", self.seq, 0))
         _v_name(t, "job_id", self.job_id, empty_ok=True)
         _v_str(t, "task_id", self.task_id, MAX_ID_LEN)
-        self._set("subtask_index", _v_int(t, "subtask_index", self.subtask_index, 0, 2**31 - 1))
+        self._set("subtask_index", _v_int(t, "subtask_index", self.subtask_index, -1, 2**31 - 1))
         self._set("subtask", _v_enum(t, "subtask", self.subtask, SubtaskType))
         self._set("path", _v_array(t, "path", self.path, (None, NQ), MAX_PATH_WAYPOINTS))
         self._set(
@@ -557,6 +562,8 @@ class PlanMsg(Message):
         _v_bool(t, "holding", self.holding)
         _v_bool(t, "reactive", self.reactive)
         self._set("part_radius_m", _v_float(t, "part_radius_m", self.part_radius_m, 0.0, 10.0))
+        _v_bool(t, "waiting", self.waiting)
+        _v_bool(t, "park", self.park)
 
     @staticmethod
     def default_reactive(subtask: SubtaskType) -> bool:

@@ -580,3 +580,26 @@ def test_other_dtypes_are_a_fault_not_a_jit_stall(qp: LocalQP) -> None:
     assert qp.solve(np.zeros(6), np.zeros(6), np.zeros(6), np.zeros(6), G, h, np.int32(0), out) == (
         QPStatus.NO_ROWS
     )
+
+
+def test_braking_bound_stops_before_a_joint_limit_at_full_speed():
+    """With braking_bound, a joint driven at full speed toward its limit never crosses it."""
+    q_min = np.full(6, -1.0)
+    q_max = np.full(6, 1.0)
+    dq_max = np.full(6, 3.0)
+    ddq_max = np.full(6, 10.0)
+    cfg = LocalQPConfig(braking_bound=True)
+    qp = LocalQP(cfg, q_min, q_max, dq_max, ddq_max)
+    q = np.full(6, 0.2)
+    dq = np.full(6, 3.0)
+    out = np.zeros(6)
+    G = np.zeros((cfg.max_rows, 6))
+    h = np.zeros(cfg.max_rows)
+    for _ in range(400):
+        st = qp.solve(q, dq, np.full(6, 2.0), np.full(6, 3.0), G, h, 0, out)
+        assert st >= 0, (st, q, dq)
+        assert np.all(np.abs(out - dq) <= ddq_max * cfg.period_s + 1e-9)
+        q = q + out * cfg.period_s
+        dq = out.copy()
+        assert np.all(q <= q_max + 1e-12), q
+    assert np.allclose(q, q_max, atol=1e-3) and np.all(np.abs(dq) < 0.05)
