@@ -75,7 +75,7 @@ class SimConfig:
     robots: tuple[str, ...] | None = None
     period_s: float | None = None
     planner_cycle_s: float | None = None
-    arrival_jitter_s: float = 1.0
+    arrival_jitter_s: float = 3.0
     max_time_s: float = 1200.0
     servo_tau_s: float = 0.0
     cache_dir: Path | None = None
