@@ -19,6 +19,9 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "status": ("services.cli.status", "robots, sub-tasks, waits, loop statistics, process health"),
     "demo": ("services.cli.demo", "start the stack, run a job end to end, print the summary, stop"),
     "soak": ("services.cli.soak", "real-time soak test with a loop-jitter report"),
+    "report": ("services.cli.report", "PNG plots + an HTML page from summaries, bench / soak results, recordings"),
+    "replay": ("services.cli.replay", "publish an MCAP recording again over Zenoh (recorded or scaled speed)"),
+    "view": ("services.cli.view", "live 3D view of the cell in the browser (Zenoh state or a recording)"),
 }
 
 

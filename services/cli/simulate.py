@@ -31,6 +31,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", type=Path, default=None, help="write the summary JSON here (default: stdout)")
     p.add_argument("--timeline", type=Path, default=None, help="write the timeline as CSV here")
     p.add_argument("--series", type=Path, default=None, help="write the separation/clearance series as CSV here")
+    p.add_argument("--record", type=Path, default=None, metavar="FILE.mcap", help="record plans, states, events, job status and telemetry into an MCAP file (services/recorder.py)")
 
 
 def default_cache_dir() -> Path:
@@ -72,8 +73,11 @@ def run(args: argparse.Namespace) -> int:
         )
         t0 = time.perf_counter()
         sim = Simulation(cell, job, cfg, progress=roadmap_progress)
+        from services.recorder import SimRecorder
+
+        recorder = SimRecorder(sim, args.record, {"cell_file": args.cell.resolve(), "job_file": args.job.resolve()})
         t1 = time.perf_counter()
-        res = sim.run()
+        res = sim.run(probe=recorder)
         t2 = time.perf_counter()
     except MultiflexError as exc:
         log.error("%s", exc)
@@ -82,6 +86,8 @@ def run(args: argparse.Namespace) -> int:
     s = res.summary
     s["wall_setup_s"] = round(t1 - t0, 3)
     s["wall_run_s"] = round(t2 - t1, 3)
+    s["series"] = recorder.series()
+    recorder.close(s)
     text = json.dumps(s, indent=2)
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)
