@@ -734,8 +734,12 @@ def _bench_qp(run: dict[str, Any]) -> dict[str, Any]:
     """Re-solve the recorded problems (timed) and compare with quadprog on the paper's form."""
     from multiflex_core.local_qp import LocalQP, QPStatus
 
+    import dataclasses
+
     cfg = run["cfg"]
-    qcfg = cfg.qp_config()
+    # the recorded problems are re-solved in the paper's exact form (the local planner adds a
+    # braking-distance position bound, which quadprog's reference problem does not have)
+    qcfg = dataclasses.replace(cfg.qp_config(), braking_bound=False)
     T = cfg.period_s
     mr = qcfg.max_rows
     us: list[float] = []

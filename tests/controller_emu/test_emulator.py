@@ -502,7 +502,9 @@ def test_udp_foreign_sender_is_ignored_and_counted(
             rogue.recv(2048)  # no WELCOME, no STATE for the stranger
         q, _ = emu.joint_state()
         np.testing.assert_allclose(q, HOME, atol=1e-12)
-        assert emu.counters.accepted == 1
+        # the peer's own setpoint may be processed after the stranger's datagrams
+        assert wait_for(lambda: emu.counters.accepted == 1)
+        assert emu.counters.foreign == 2
 
 
 def test_udp_sequence_gap_and_duplicate_counted(

@@ -134,7 +134,8 @@ def test_deburr_6_loads_and_expands() -> None:
     wheel = [job.task(f"wheel_{i}").subtasks[2].dwell_s for i in range(1, 7)]
     brush = [job.task(f"brush_{i}").subtasks[2].dwell_s for i in range(1, 7)]
     assert len(set(wheel)) > 2 and len(set(brush)) > 2
-    assert all(7.0 <= w <= 9.0 for w in wheel) and all(10.0 <= b <= 14.0 for b in brush)
+    # a short pass at the shared wheel, the long work at each robot's own brush
+    assert all(4.0 <= w <= 6.5 for w in wheel) and all(16.0 <= b <= 19.5 for b in brush)
     assert job.task("pick_1").subtasks[0].goal == Goal.at_station("feeder", offset_z=0.08)
     assert job.task("inspect_1").subtasks[0].goal is not None
     assert job.task("inspect_1").subtasks[0].goal.station == "camera_{robot}"

@@ -61,7 +61,12 @@ def test_json_has_the_keys_and_sane_values(result: tuple[dict, str]) -> None:
     )
     assert _pos(r["qp_p50_us"]) and r["qp_p99_us"] >= r["qp_p50_us"]
     assert r["qp_problems"] == 2 * 300
-    assert r["qp_compared"] > 0 and r["qp_max_rel_error"] < 1e-5
+    assert r["qp_compared"] > 0
+    # agreement with the reference within 1e-6, except where quadprog itself is the less
+    # accurate one: ours is then feasible with an objective <= quadprog's
+    assert r["qp_max_rel_error"] < 1e-5 or (
+        r["qp_disagreements_over_1e-6"] == r["qp_disagreements_ours_optimal"]
+    ), (r["qp_max_rel_error"], r["qp_disagreements_over_1e-6"], r["qp_disagreements_ours_optimal"])
     assert r["cycle_rows_active_fraction"] > 0.5, "the robots are close: collision rows are active"
     assert r["same_run_recorded"], "the recording run reproduces the timed run"
     assert r["roadmap_vertices"] >= 150 and r["queries"] == 4

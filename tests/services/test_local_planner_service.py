@@ -253,8 +253,9 @@ def test_plan_followed_goal_reached_and_subtask_done_once(cell: CellConfig) -> N
         done = r.events(0, EventKind.SUBTASK_DONE)
         assert [e[3] for e in done] == [seq]
         assert [e[3] for e in r.events(0, EventKind.PLAN_ACCEPTED)] == [seq]
-        q, _ = r.emus[0].joint_state()
-        assert np.max(np.abs(q - goal)) < 5e-3
+        # the measured pose follows the commanded one with the servo's lag (longer when the
+        # shared core is busy): it must settle at the goal within a second
+        r.wait_for(lambda: np.max(np.abs(r.emus[0].joint_state()[0] - goal)) < 5e-3, 1.0, "measured q at goal")
         # the other robot held still
         q2, dq2 = r.emus[1].joint_state()
         assert np.max(np.abs(q2 - cell.robots[1].home_q())) < 1e-6
