@@ -732,9 +732,9 @@ def _rel_err(x: NDArray[np.float64], ref: NDArray[np.float64]) -> float:
 
 def _bench_qp(run: dict[str, Any]) -> dict[str, Any]:
     """Re-solve the recorded problems (timed) and compare with quadprog on the paper's form."""
-    from multiflex_core.local_qp import LocalQP, QPStatus
-
     import dataclasses
+
+    from multiflex_core.local_qp import LocalQP, QPStatus
 
     cfg = run["cfg"]
     # the recorded problems are re-solved in the paper's exact form (the local planner adds a
