@@ -116,6 +116,9 @@ class LocalPlannerConfig:
             motion is slowed by the ratio (an arm at full speed cannot brake inside d_react).
             0 disables it.
         slow_min_scale: the slowest reference scale it applies.
+        oscillation_rad: a reactive motion whose distance to its goal (∞-norm) grows by more
+            than this after having shrunk counts one oscillation (advancing and retreating
+            without reaching the goal, the paper's failure mode of pure reactive planning).
     """
 
     period_s: float = 0.004
@@ -138,6 +141,7 @@ class LocalPlannerConfig:
     d_react_static: float = 0.10
     brake_decel_mps2: float = 3.0
     slow_min_scale: float = 0.2
+    oscillation_rad: float = 0.05
 
     @classmethod
     def from_mapping(cls, m: dict[str, object] | None) -> LocalPlannerConfig:
@@ -482,6 +486,8 @@ class _RobotBuffers:
     t_done: float = -1.0
     faults: int = 0
     fallbacks: int = 0
+    best_err: float = np.inf  # closest the robot came to its plan's end so far [rad]
+    oscillations: int = 0
     slow_lag: int = 0  # periods the reference waited for a lagging robot
     slow_closing: int = 0  # periods the reference was slowed by speed and separation
     extra: dict[str, float] = field(default_factory=dict)
@@ -640,6 +646,7 @@ class LocalPlanner:
         )
         b.tau = 0.0
         b.t_done = -1.0
+        b.best_err = np.inf
         b.phase = int(RobotPhase.MOVING)
 
     def set_holding(self, i: int, holding: bool) -> None:
@@ -656,6 +663,7 @@ class LocalPlanner:
             "faults": self.faults,
             "qp_fallbacks": sum(b.fallbacks for b in self._buf),
             "relaxed_rows": self.relaxed_rows,
+            "oscillations": sum(b.oscillations for b in self._buf),
             "slowed_lag_periods": sum(b.slow_lag for b in self._buf),
             "slowed_closing_periods": sum(b.slow_closing for b in self._buf),
             "qp_failures": sum(int(sum(b.qp.failures.values())) for b in self._buf),
@@ -765,6 +773,13 @@ class LocalPlanner:
         if plan is None:
             out.phase[i] = int(RobotPhase.HOLD)
         elif b.phase == int(RobotPhase.MOVING):
+            if plan.reactive and not plan.hold_only:
+                e_goal = float(np.max(np.abs(q - plan.q_end)))
+                if e_goal < b.best_err:
+                    b.best_err = e_goal
+                elif e_goal > b.best_err + cfg.oscillation_rad:
+                    b.oscillations += 1  # pushed back: count it, then watch from here
+                    b.best_err = e_goal
             traj_done = b.tau >= plan.trajectory.duration
             if plan.hold_only:
                 out.phase[i] = int(RobotPhase.MOVING)

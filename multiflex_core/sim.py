@@ -340,6 +340,7 @@ class Simulation:
                 "qp_fallbacks": int(counters["qp_fallbacks"]),
                 "local_planner_faults": int(counters["faults"]),
                 "relaxed_rows": int(counters["relaxed_rows"]),
+                "oscillations": int(counters["oscillations"]),
                 "slowed_lag_periods": int(counters["slowed_lag_periods"]),
                 "slowed_closing_periods": int(counters["slowed_closing_periods"]),
                 "periods": steps,

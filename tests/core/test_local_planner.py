@@ -89,6 +89,7 @@ def test_tracks_an_lspb_trajectory_with_nothing_near(cell):
     steps = int((traj.duration + 1.0) / cfg.period_s)
     done = _run(lp, plants, params, cfg, steps, rec)
     assert done.get(0) == [(7, done[0][0][1])], "done reported exactly once"
+    assert lp.counters()["oscillations"] == 0
     assert np.max(np.abs(plants[0].q - goal)) < 5e-3
     assert max(errs) < 0.05, f"tracking error {max(errs):.4f} rad"
     assert lag[-1] < 0.1, f"the reference was held back {lag[-1]:.3f} s on a free path"
@@ -114,6 +115,7 @@ def test_two_robots_head_on_keep_d_eq_and_settle(cell):
     # settled: the last second is nearly still, and the distance does not oscillate
     tail = int(1.0 / cfg.period_s)
     assert max(speed[-tail:]) < 0.05
+    assert lp.counters()["oscillations"] <= 1, "the blocked robot may be pushed back once, not back and forth"
     d_tail = np.array(dist[-tail:])
     assert d_tail.max() - d_tail.min() < 0.005
 
@@ -157,3 +159,19 @@ def test_unexpected_exception_becomes_fault_and_decelerates(cell):
     assert np.all(dv <= robots[0].ddq_max * cfg.period_s + 1e-9), "deceleration within limits"
     assert np.all(np.abs(lp.dq[0]) <= np.abs(v0) + 1e-12)
     assert lp.counters()["faults"] == 1
+
+
+def test_oscillation_is_detected_and_counted(cell):
+    """A robot pushed away from its goal again and again counts each retreat."""
+    lp, robots, plants, params, cfg = _setup(cell, statics=False)
+    q0 = plants[0].q.copy()
+    goal = q0.copy()
+    goal[0] += 0.6
+    lp.set_plan(0, 1, np.vstack([q0, goal]), reactive=True)
+    _run(lp, plants, params, cfg, 100)
+    # emulate being pushed back twice (as a stronger reactive constraint would)
+    for _ in range(2):
+        lp.q[0] = q0
+        lp.dq[0] = 0.0
+        _run(lp, plants, params, cfg, 60)
+    assert lp.counters()["oscillations"] >= 2
