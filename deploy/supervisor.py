@@ -22,6 +22,7 @@ Manifest (TOML; ``deploy/manifest.toml`` is the default)
     [[process]]
     name = "emu_{robot}"        # unique; a key-safe name after expansion
     for_each = "robot"          # optional: one process per robot of the cell ({robot})
+    when = "{record}"           # optional: start it only when this expands to a non-empty string
     argv = ["{python}", "-m", "controller_emu", "--cell", "{cell}", "--robot", "{robot}"]
     order = 10                  # start order (ties: manifest order); stop is the reverse
     ready = "delay"             # "liveliness" | "delay" | "exit" | "none"
@@ -178,7 +179,7 @@ class Manifest:
 
 
 _PLACEHOLDER = re.compile(r"\{\{|\}\}|\{([A-Za-z_][A-Za-z0-9_]*)\}")
-_PROCESS_KEYS = {f.name for f in dataclasses.fields(ProcessSpec)} | {"for_each"}
+_PROCESS_KEYS = {f.name for f in dataclasses.fields(ProcessSpec)} | {"for_each", "when"}
 _FLOAT_KEYS = {
     "ready_delay_s",
     "ready_timeout_s",
@@ -300,6 +301,12 @@ def load_manifest(
         unknown = set(entry) - _PROCESS_KEYS
         if unknown:
             raise ConfigError(where, f"unknown key(s) {', '.join(sorted(unknown))}")
+        when = entry.pop("when", None)
+        if when is not None:
+            if not isinstance(when, str):
+                raise ConfigError(f"{where}.when", "must be a string (a placeholder such as '{record}')")
+            if not expand(when, dict(base_values), f"{where}.when").strip():
+                continue  # switched off: the condition expands to an empty string
         for_each = entry.pop("for_each", None)
         if for_each not in (None, "robot"):
             raise ConfigError(f"{where}.for_each", f"{for_each!r} is not 'robot'")

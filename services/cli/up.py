@@ -42,6 +42,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="local-planner period [ms] ({period_ms} in the manifest)",
     )
     parser.add_argument(
+        "--record",
+        type=Path,
+        default=None,
+        metavar="FILE.mcap",
+        help="record every plan, state, event, job status and telemetry message into an MCAP file",
+    )
+    parser.add_argument(
         "--set",
         action="append",
         default=[],
@@ -66,6 +73,8 @@ def run(args: argparse.Namespace) -> int:
             print(f"multiflex up: --period-ms must be > 0, got {args.period_ms}")
             return 2
         overrides["period_ms"] = f"{args.period_ms:g}"
+    if args.record is not None:
+        overrides["record"] = str(args.record.resolve())
     run_dir = args.run_dir if args.run_dir is not None else DEFAULT_RUN_DIR
     run_dir.mkdir(parents=True, exist_ok=True)
     handler = logging.FileHandler(run_dir / "supervisor.log")
