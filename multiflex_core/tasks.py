@@ -1664,6 +1664,8 @@ def load_job(path: str | Path, cell: CellInfo) -> JobSpec:
         raw = tomllib.loads(data.decode("utf-8"))
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
         raise JobSpecError("", "", f"{p}: not valid TOML: {e}") from e
+    except RecursionError:  # tomllib recurses per nesting level (found by the decoder fuzz tests)
+        raise JobSpecError("", "", f"{p}: not valid TOML: arrays or tables nested too deeply") from None
     return parse_job(raw, cell)
 
 

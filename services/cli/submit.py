@@ -108,7 +108,7 @@ def load_spec(path: Path) -> dict[str, Any]:
         raise ValueError(f"{path}: cannot read the job file ({exc.strerror})") from exc
     try:
         return tomllib.loads(data.decode("utf-8"))
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError, RecursionError) as exc:
         raise ValueError(f"{path}: not valid TOML: {exc}") from exc
 
 

@@ -21,8 +21,9 @@ Watchdogs: the RT-kill stack uses the controllers' default, 3 periods (what is t
 The other stacks use 1 s, as the CI soak (``tests/soak/test_soak_ci.py``): on this shared
 2-core VM stalls of 0.1–0.2 s from other suites' RT stacks trip a 12 ms watchdog, and
 those stacks test other things (a trip there would fail their job for an unrelated
-reason). With 5 % independent loss a 1-s watchdog (250 periods) is never reached by
-losses alone.
+reason); their local planner's controller-state timeout is 1 s as well (see
+``tests/soak/test_soak_ci.py``). With 5 % independent loss a 1-s watchdog (250 periods)
+is never reached by losses alone.
 """
 
 from __future__ import annotations
@@ -59,6 +60,9 @@ ROBOTS = tuple(CELL.robot_names)
 PERIOD_MS = 4.0
 T = PERIOD_MS * 1e-3
 REQUIRED_CLEARANCE = float(CELL.local_planner["d_eq"]) - float(CELL.local_planner["mu"])
+
+LP_RELAXED = ("--auto-reset", "--state-timeout-ms", "1000")
+"""The local planner's flags on the stacks with the 1-s watchdog (state timeout = watchdog)."""
 
 R = TypeVar("R")
 
@@ -340,9 +344,7 @@ def test_kill9_rt_process_mid_motion(rt_stack: FaultStack) -> None:
 
 @pytest.fixture(scope="module")
 def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[FaultStack]:
-    fs = FaultStack(
-        tmp_path_factory.mktemp("faults"), watchdog_periods=250, lp_extra=("--auto-reset",)
-    )
+    fs = FaultStack(tmp_path_factory.mktemp("faults"), watchdog_periods=250, lp_extra=LP_RELAXED)
     try:
         yield fs
     finally:
@@ -502,7 +504,7 @@ def lossy_stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[FaultStack
     fs = FaultStack(
         tmp_path_factory.mktemp("lossy"),
         watchdog_periods=250,
-        lp_extra=("--auto-reset",),
+        lp_extra=LP_RELAXED,
         emu_extra={
             lossy: ["--loss", "0.05", "--delay-prob", "0.02", "--delay-ms", "25", "--seed", "7"]
         },
@@ -536,8 +538,9 @@ def test_udp_loss_and_delay_spikes_on_one_link(lossy_stack: FaultStack) -> None:
     # losses counted: injected drops and delays show up as sequence gaps / late setpoints
     li = d[lossy]
     assert li["injected_loss"] > 0 and li["injected_delay"] > 0
-    assert 0 < li["seq_gaps"] <= li["injected_loss"] + li["injected_delay"]
-    assert 0 < li["late"] <= li["injected_delay"]
+    # (+3: a datagram delayed just before the window started may arrive late inside it)
+    assert 0 < li["seq_gaps"] <= li["injected_loss"] + li["injected_delay"] + 3
+    assert 0 < li["late"] <= li["injected_delay"] + 3
     assert li["seq_gaps"] >= 0.8 * (li["injected_loss"] + li["late"])  # each loss is a gap
     expected = li["received"] * 0.05
     assert 0.5 * expected <= li["injected_loss"] <= 1.6 * expected, (li, expected)

@@ -6,10 +6,14 @@ recording tap, the cell monitor, the planner, the RT local planner); the soak jo
 duration. Asserted — the functional invariants, which must hold on a loaded machine:
 
 * 0 watchdog trips, 0 setpoints lost (sequence gaps) and 0 out of order at the
-  controllers, 0 setpoints rejected by a joint / velocity / acceleration check;
+  controllers, 0 setpoints rejected by a joint / velocity / acceleration check, 0
+  clearance violations seen by the independent cell monitor;
 * every job submitted succeeded (and at least three ran), no process restarted, every
   process exited cleanly;
 * RSS growth of every process ≤ 25 MiB (measured: < 1 MiB in 40–60 s).
+
+Also (fast): the fixed-size histogram's quantiles against numpy, and the soak manifest
+loads in the supervisor's own manifest loader.
 
 Printed, never asserted: the RT loop's wake-lateness and compute percentiles, overruns,
 the controllers' setpoint inter-arrival and jitter percentiles, plan latency.
@@ -22,7 +26,12 @@ watchdog trips in 30–40 s, from stalls of the loop and of the emulators of 0.1
 the stream is never *interrupted* (a dead or hung sender trips a 1 s watchdog too); the
 3-period watchdog itself is checked by ``tests/integration/test_faults.py`` (kill -9 of
 the RT process: every controller in protective stop within 3 periods). Jitter figures are
-printed for the record.
+printed for the record. The local planner's controller-state timeout is raised to the
+same 1 s: with its 100 ms default a loop stall of ≥ 100 ms (seen once in a 150-s soak
+here) makes it declare the controller lost and resync at once from the measured state,
+and the controller then rejects the next setpoint (its acceleration check compares with
+the last setpoint's velocity from before the stall, not with the robot that has stopped
+meanwhile) — a known defect, reported, not what this soak measures.
 """
 
 from __future__ import annotations
@@ -35,7 +44,7 @@ from pathlib import Path
 
 import pytest
 
-pytestmark = [pytest.mark.soak, pytest.mark.integration, pytest.mark.timeout(300)]
+pytestmark = pytest.mark.timeout(300)
 
 REPO = Path(__file__).resolve().parents[2]
 CELL = REPO / "deploy" / "cells" / "deburr.toml"
@@ -45,6 +54,61 @@ WATCHDOG_S = 1.0
 RSS_LIMIT_MB = 25.0
 
 
+def test_histogram_is_fixed_size_and_accurate() -> None:
+    import numpy as np
+
+    from services.soak.hist import HdrHistogram
+
+    rng = np.random.default_rng(5)
+    x = np.concatenate([rng.lognormal(np.log(4e-3), 0.05, 50_000), rng.exponential(2e-4, 5_000)])
+    h = HdrHistogram()
+    size = len(h.counts)
+    for v in x:
+        h.add(float(v))
+    assert len(h.counts) == size and h.n == x.size
+    for p in (0.5, 0.99, 0.999):
+        ref = float(np.quantile(x, p))
+        got = h.quantile_s(p)
+        assert (
+            ref <= got * (1 + 1e-9) and got <= ref * (1 + 2 ** -(h.sub_bits - 1)) + 1e-9
+        )  # one bucket
+    assert h.max_ns == int(x.max() * 1e9)
+    g = HdrHistogram.from_dict(json.loads(json.dumps(h.to_dict())))
+    assert g.counts == h.counts and g.quantiles_s((0.5, 0.999)) == h.quantiles_s((0.5, 0.999))
+    g.merge(h)
+    assert g.n == 2 * h.n and g.quantile_s(0.5) == h.quantile_s(0.5)
+
+
+def test_soak_manifest_loads_in_the_supervisor(tmp_path: Path) -> None:
+    from deploy.supervisor import load_manifest
+    from services.soak.manifest import ManifestOptions, build_manifest, dumps_toml
+
+    opts = ManifestOptions(robots=("r1", "r2"), watchdog_periods=7, emu_rt_priority=70,
+                           emu_extra={"r2": ["--loss", "0.05"]}, lp_extra=("--auto-reset",))  # fmt: skip
+    p = tmp_path / "m.toml"
+    p.write_text(dumps_toml(build_manifest(opts)))
+    vals = {"python": sys.executable, "cell": str(CELL), "cell_name": "deburr", "zenoh_config": "z.json5",
+            "port": "0", "run_dir": str(tmp_path)}  # fmt: skip
+    man = load_manifest(p, vals, ("r1", "r2"))
+    by = {s.name: s for s in man.processes}
+    order = [s.name for s in man.processes]
+    assert order.index("planner") < order.index("planner_ready") < order.index("local_planner")
+    assert "services.soak.emu" in by["emu_r1"].argv and "--loss" in by["emu_r2"].argv
+    argv = list(by["emu_r1"].argv)
+    last = (
+        len(argv) - 1 - argv[::-1].index("--watchdog-periods")
+    )  # the soak's (argparse: last wins)
+    assert "--loss" not in argv and argv[last + 1] == "7"
+    assert "--auto-reset" in by["local_planner"].argv and by["planner_ready"].ready == "exit"
+    no_planner = build_manifest(ManifestOptions(robots=("r1", "r2"), with_planner=False))
+    assert all(
+        "planner" not in str(e["name"]) or e["name"] == "local_planner"
+        for e in no_planner["process"]
+    )
+
+
+@pytest.mark.soak
+@pytest.mark.integration
 def test_soak_60s_at_4ms_holds_the_functional_invariants(tmp_path: Path) -> None:
     out = tmp_path / "soak"
     watchdog = int(round(WATCHDOG_S / (PERIOD_MS * 1e-3)))
@@ -52,7 +116,8 @@ def test_soak_60s_at_4ms_holds_the_functional_invariants(tmp_path: Path) -> None
     res = subprocess.run(
         [sys.executable, "-m", "services.cli", "soak", str(CELL), "--duration", f"{DURATION_S:g}",
          "--period-ms", f"{PERIOD_MS:g}", "--out", str(out), "--json", "--drive", "jobs",
-         "--watchdog-periods", str(watchdog), "--auto-reset", "--rss-limit-mb", f"{RSS_LIMIT_MB:g}"],
+         "--watchdog-periods", str(watchdog), "--state-timeout-ms", f"{WATCHDOG_S * 1e3:g}", "--auto-reset", "--rss-limit-mb", f"{RSS_LIMIT_MB:g}",
+         "--profile-cycles", "1000"],
         cwd=REPO, env=env, capture_output=True, text=True, timeout=280,
     )  # fmt: skip
     assert res.returncode in (0, 1), (
@@ -76,6 +141,7 @@ def test_soak_60s_at_4ms_holds_the_functional_invariants(tmp_path: Path) -> None
     assert fig["watchdog_trips"] == 0, why
     assert fig["seq_gaps"] == 0 and fig["late_setpoints"] == 0, why  # no setpoint lost
     assert fig["rejected_limit"] == 0, why  # no limit violation at the controllers
+    assert fig["clearance_violations"] == 0, (s["min_clearance_m"], why)  # the cell monitor
     assert s["controller_counters"]["accepted"] > 0.9 * 2 * DURATION_S / (PERIOD_MS * 1e-3)
     assert fig["jobs_completed"] >= 3 and fig["jobs_failed"] == 0, why
     assert not s["submit_errors"], why
