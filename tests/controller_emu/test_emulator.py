@@ -265,7 +265,7 @@ def test_foreign_senders_and_wrong_sessions_are_ignored() -> None:
     stranger = ("127.0.0.1", 40999)
     h.send(dg.encode_setpoint(h.session, 2, 0.0, HOME + 0.001), stranger)  # right token, wrong port
     h.send(dg.encode_setpoint(h.session + 1, 2, 0.0, HOME + 0.001))  # right port, wrong token
-    h.send(dg.encode_setpoint(h.session, 2, 0.0, HOME + 0.001), ("10.0.0.5", PEER[1]))
+    h.send(dg.encode_setpoint(h.session, 2, 0.0, HOME + 0.001), ("127.0.0.2", PEER[1]))  # other host
     assert h.hello(addr=stranger) is None  # cannot take over an active session
     h.send(dg.encode_bye(h.session), stranger)
     assert h.send(dg.encode_hello(1, "r2")) == []  # another robot's name
@@ -611,7 +611,7 @@ def test_cli_runs_and_stops_cleanly_on_sigterm(tmp_path: Path) -> None:
 
 def test_cli_bad_configuration_exits_2() -> None:
     r = subprocess.run(
-        [sys.executable, "-m", "controller_emu", "--port", "0", "--peer", "192.168.1.5"],
+        [sys.executable, "-m", "controller_emu", "--port", "0", "--peer", "0.0.0.0"],  # not loopback
         cwd=REPO,
         capture_output=True,
         text=True,
