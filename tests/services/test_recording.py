@@ -3,7 +3,6 @@ the live recorder process and ``multiflex replay`` over Zenoh (loopback hub open
 
 from __future__ import annotations
 
-import fcntl
 import json
 import os
 import signal
@@ -35,64 +34,11 @@ CELL = REPO / "deploy" / "cells" / "deburr.toml"
 JOB = REPO / "deploy" / "jobs" / "deburr_2.toml"
 
 
-def shared_run(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
-    """One real deburr_2 simulation (``--out``, ``--record``) and one bench per session."""
-    base = tmp_path_factory.getbasetemp() / "multiflex_deburr2_run"
-    base.mkdir(exist_ok=True)
-    out = {"summary": base / "s.json", "recording": base / "run.mcap", "bench": base / "bench.json"}
-    with (base / "lock").open("w") as lock:
-        fcntl.flock(lock, fcntl.LOCK_EX)
-        procs = []
-        cli = [sys.executable, "-m", "services.cli"]
-        if not (base / "sim.done").exists():
-            cmd = [
-                *cli,
-                "simulate",
-                str(CELL),
-                str(JOB),
-                "--out",
-                str(out["summary"]),
-                "--record",
-                str(out["recording"]),
-            ]
-            procs.append(
-                (
-                    "sim",
-                    subprocess.Popen(
-                        cmd,
-                        cwd=REPO,
-                        stdout=subprocess.DEVNULL,
-                        stderr=(base / "sim.log").open("wb"),
-                    ),
-                )
-            )
-        if not (base / "bench.done").exists():
-            cmd = [*cli, "bench", "deburr", "--job", str(JOB), "--seeds", "1", "--json"]
-            procs.append(
-                (
-                    "bench",
-                    subprocess.Popen(
-                        cmd,
-                        cwd=REPO,
-                        stdout=out["bench"].open("wb"),
-                        stderr=(base / "bench.log").open("wb"),
-                    ),
-                )
-            )
-        for name, p in procs:
-            try:
-                rc = p.wait(timeout=600)
-            except subprocess.TimeoutExpired:
-                p.kill()
-                raise
-            assert rc == 0, f"{name} failed: {(base / f'{name}.log').read_text()[-2000:]}"
-            (base / f"{name}.done").touch()
-    return out
 
 
 @pytest.fixture(scope="module")
-def run(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
-    return shared_run(tmp_path_factory)
+def run(deburr2_run: dict[str, Path]) -> dict[str, Path]:
+    return deburr2_run
 
 
 def _samples() -> list[tuple[str, m.Message]]:
