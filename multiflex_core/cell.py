@@ -54,6 +54,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .errors import ConfigError
+from .geometry import rpy_to_matrix
 
 if TYPE_CHECKING:  # pragma: no cover
     from .geometry import StaticObstacles
@@ -70,20 +71,6 @@ __all__ = [
     "pose_from_xyz_rpy",
     "rpy_to_matrix",
 ]
-
-
-def rpy_to_matrix(roll: float, pitch: float, yaw: float) -> NDArray[np.float64]:
-    """Rotation matrix R = Rz(yaw)·Ry(pitch)·Rx(roll) (URDF convention), angles [rad]."""
-    cr, sr = math.cos(roll), math.sin(roll)
-    cp, sp = math.cos(pitch), math.sin(pitch)
-    cy, sy = math.cos(yaw), math.sin(yaw)
-    return np.array(
-        [
-            [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
-            [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
-            [-sp, cp * sr, cp * cr],
-        ]
-    )
 
 
 def pose_from_xyz_rpy(xyz: Any, rpy_rad: Any) -> NDArray[np.float64]:

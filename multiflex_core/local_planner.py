@@ -853,6 +853,7 @@ class LocalPlanner:
     def _min_distance_only(self, i: int) -> float:
         """Smallest distance to the other robots (non-reactive motion: no rows)."""
         r = self.robots[i]
+        b = self._buf[i]
         dmin = np.inf
         for j in range(self.n):
             if j == i:
@@ -862,8 +863,12 @@ class LocalPlanner:
             self._pair_cc(
                 self._caps[i], r.capsule_radius, self._caps[j], rj.capsule_radius, D, PA, PB, NN
             )
-            mask = np.outer(r.capsule_active, rj.capsule_active)
-            if mask.any():
-                dmin = min(dmin, float(D[mask].min()))
-        self._buf[i].d_robot = dmin
+            # the pair collector with d_react = -inf keeps no pair and only returns the minimum
+            # over active capsules: no mask arrays built in the loop
+            _, dm = _collect_pairs(
+                D, PA, PB, NN, r.capsule_active, rj.capsule_active, -np.inf, j,
+                b.buf_d, b.buf_pa, b.buf_pb, b.buf_n, b.buf_dr, b.buf_cap, b.buf_ocap, b.buf_src, 0,
+            )  # fmt: skip
+            dmin = min(dmin, dm)
+        b.d_robot = dmin
         return dmin

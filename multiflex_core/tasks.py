@@ -114,6 +114,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from multiflex_core.errors import DependencyCycleError, JobSpecError, JointLimitError
+from multiflex_core.geometry import rpy_to_matrix as _rpy_to_matrix
 
 __all__ = [
     "MAX_DEPENDENCIES",
@@ -206,25 +207,10 @@ def rpy_to_matrix(rpy: Sequence[float]) -> NDArray[np.float64]:
         rpy: (roll, pitch, yaw) [rad].
 
     Returns:
-        (3, 3) rotation matrix.
+        (3, 3) rotation matrix (:func:`multiflex_core.geometry.rpy_to_matrix`).
     """
     r, p, y = (float(v) for v in rpy)
-    cr, sr, cp, sp, cy, sy = (
-        math.cos(r),
-        math.sin(r),
-        math.cos(p),
-        math.sin(p),
-        math.cos(y),
-        math.sin(y),
-    )
-    return np.array(
-        [
-            [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
-            [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
-            [-sp, cp * sr, cp * cr],
-        ],
-        dtype=np.float64,
-    )
+    return _rpy_to_matrix(r, p, y)
 
 
 @dataclass(frozen=True, slots=True)
