@@ -112,6 +112,15 @@ class ControllerLink:
 
     # ------------------------------------------------------------------ handshake (blocking, start-up)
 
+    def forget_session(self) -> None:
+        """Drop the current session locally (no BYE): its STATEs are ignored from now on and
+        only a WELCOME answering the next :meth:`send_hello` opens a session again. For a
+        controller that went silent: its old session may still be open over there, and a
+        stream resumed in it would be checked against the setpoints sent before the gap."""
+        self.session = 0
+        self.state = None
+        self.welcome = None
+
     def send_hello(self) -> int:
         """Send a HELLO (non-blocking); returns its nonce."""
         self._nonce = (self._nonce + 1) & dg.U32_MAX
@@ -231,6 +240,9 @@ class ControllerLink:
                 self.state = newest = msg
             elif isinstance(msg, dg.Welcome):
                 if msg.nonce == self._pending_nonce:
+                    if msg.session != self.session:
+                        self.seq = 0  # a new session's setpoints are numbered from 1
+                        self.state = None
                     self.welcome = msg
                     self.session = msg.session
                 else:

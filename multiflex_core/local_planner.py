@@ -56,10 +56,16 @@ from .local_qp import LocalQP, LocalQPConfig, QPStatus
 from .trajectory import Trajectory, plan_lspb
 
 if TYPE_CHECKING:  # pragma: no cover
+    from .clock import Clock
     from .geometry import StaticObstacles
     from .robot import RobotModel
 
+STAGE_NAMES = ("kin_dist", "traj", "qp")
+"""Stages timed by :class:`LocalPlanner` when it is given a clock (``stage_s`` order):
+kinematics + distances + collision rows, trajectory sample + reference scaling, QP."""
+
 __all__ = [
+    "STAGE_NAMES",
     "ActivePlan",
     "LocalPlanner",
     "LocalPlannerConfig",
@@ -501,6 +507,9 @@ class LocalPlanner:
             are used; each model is owned by this planner while it runs).
         statics: the cell's static objects.
         config: settings.
+        clock: when given, each :meth:`update` times its stages with ``clock.now()`` into
+            :attr:`stage_s` (seconds, summed over the robots, :data:`STAGE_NAMES` order);
+            None (the simulation): no timing.
     """
 
     def __init__(
@@ -508,6 +517,7 @@ class LocalPlanner:
         robots: list[RobotModel],
         statics: StaticObstacles,
         config: LocalPlannerConfig | None = None,
+        clock: Clock | None = None,
     ) -> None:
         from .geometry import all_pairs_capsule_capsule_kernel, all_pairs_capsule_static_kernel
 
@@ -591,6 +601,10 @@ class LocalPlanner:
         self.cycles = 0
         self.relaxed_rows = 0
         self.synced = np.zeros(self.n, dtype=bool)
+        self._now = clock.now if clock is not None else None
+        self.timed = clock is not None
+        self.stage_s = np.zeros(len(STAGE_NAMES))
+        """Stage times of the last :meth:`update` [s] (only with a clock)."""
 
     # ------------------------------------------------------------------ non-RT entry points
     def index(self, robot: str) -> int:
@@ -674,12 +688,18 @@ class LocalPlanner:
         """One period for every robot. Never raises."""
         status = StepStatus.OK
         self.cycles += 1
+        now = self._now
         try:
+            if now is not None:
+                self.stage_s.fill(0.0)
+                t0 = now()
             for i, r in enumerate(self.robots):
                 if not self.synced[i]:
                     self.resync(i, inp.q[i], inp.dq[i])
                 r.update(self.q[i])
                 self._caps[i][:] = r.capsules_cached()
+            if now is not None:
+                self.stage_s[0] += now() - t0
             for i in range(self.n):
                 st = self._step_robot(i, inp.t, out)
                 if st < 0:
@@ -713,6 +733,9 @@ class LocalPlanner:
         dq = self.dq[i]
         out.done_seq[i] = 0
         plan = b.plan
+        now = self._now
+        if now is not None:
+            t0 = now()
 
         # 1. reference
         if plan is None:
@@ -747,6 +770,9 @@ class LocalPlanner:
             dur = plan.trajectory.duration
             out.progress[i] = 1.0 if dur <= 0.0 else min(1.0, b.tau / dur)
 
+        if now is not None:
+            t1 = now()
+            self.stage_s[1] += t1 - t0
         # 2. collision rows
         n_rows = 0
         dmin = np.inf
@@ -756,9 +782,14 @@ class LocalPlanner:
             dmin = self._min_distance_only(i)
         out.min_distance[i] = dmin
         out.n_rows[i] = n_rows
+        if now is not None:
+            t2 = now()
+            self.stage_s[0] += t2 - t1
 
         # 3. QP
         st = b.qp.solve(q, dq, b.q_d, b.dq_d, b.G, b.h, n_rows, b.dq_next)
+        if now is not None:
+            self.stage_s[2] += now() - t2
         ret = 0
         if st < 0:
             b.fallbacks += 1

@@ -281,8 +281,9 @@ def _main(args: argparse.Namespace) -> int:
         ", ".join(f"{n}@{_LOOPBACK}:{ports[n]}" for n in names),
     )  # fmt: skip
     robots = cell.build_robots()
-    planner = LocalPlanner(robots, cell.build_statics(), lp_cfg)
     clock = MonotonicClock(spin_s=spin_s)
+    # the planner times its stages (kinematics + distances, trajectory, QP) with the loop's clock
+    planner = LocalPlanner(robots, cell.build_statics(), lp_cfg, clock=clock)
     rt_cfg = RTLoopConfig(
         period_s=T,
         rt_priority=args.rt_priority if rt_on else None,

@@ -141,6 +141,7 @@ class Detail(enum.IntEnum):
     SYNCED = 10
     PERIOD_MISMATCH = 11
     RESET_SENT = 12
+    WAIT_REST = 13
 
 
 def describe(code: Detail | int, a: float = 0, b: float = 0) -> str:
@@ -178,6 +179,11 @@ def describe(code: Detail | int, a: float = 0, b: float = 0) -> str:
         return f"controller period {a * 1e3:.3g} ms differs from the loop period {b * 1e3:.3g} ms"
     if code == Detail.RESET_SENT:
         return "robot at rest after a protective stop: RESET sent (auto_reset)"
+    if code == Detail.WAIT_REST:
+        return (
+            f"controller connected while the robot moves ({a:.3g} rad/s > {b:.3g}): "
+            "waiting for it to come to rest before taking over"
+        )
     return ""
 
 
@@ -293,8 +299,12 @@ class LatencyHistogram:
 _ZEROS = [0] * LatencyHistogram.N_BUCKETS
 _UPPER_NS = [LatencyHistogram.bucket_upper_ns(i) for i in range(LatencyHistogram.N_BUCKETS)]
 
-STAGES = ("wake_late", "read", "plans", "update", "send", "compute")
-"""Histogram names: wake lateness, the four stages, and the whole cycle's work."""
+STAGES = ("wake_late", "read", "plans", "update", "send", "compute", "kin_dist", "traj", "qp")
+"""Histogram names: wake lateness, the four stages of a cycle (read = controller I/O in,
+send = setpoints out + events), the whole cycle's work, and the parts of ``update`` that the
+local planner times itself when it was given the loop's clock
+(:data:`multiflex_core.local_planner.STAGE_NAMES`: kinematics + distances + rows,
+trajectory, QP; summed over the robots)."""
 
 
 class _Window:
@@ -345,6 +355,12 @@ class RTLoopConfig:
         state_interval_s: decimation of the RobotStateMsg output [s].
         hello_retry_s: HELLO retransmission while connecting [s].
         sync_timeout_s: no sync within this → a FAULT event (retrying continues) [s].
+        sync_rest_dq: a (re)connected controller is taken over only once its robot moves
+            slower than this on every joint [rad/s]. The measured state is up to a period
+            or two old when the first setpoint arrives; taking over a moving robot would
+            anchor the stream behind it and the controller's acceleration check rejects
+            it (seen in a soak after a 100 ms host stall). A new session without setpoints
+            holds the last target, so the robot comes to rest by itself.
         state_timeout_s: no STATE for this long → controller lost [s].
         auto_reset: send RESET to a stopped controller once it is at rest (default: the
             operator resets it, e.g. the emulator's ``reset()`` / a pendant).
@@ -366,6 +382,7 @@ class RTLoopConfig:
     state_interval_s: float = 0.01
     hello_retry_s: float = 0.1
     sync_timeout_s: float = 1.0
+    sync_rest_dq: float = 1e-3
     state_timeout_s: float = 0.1
     auto_reset: bool = False
     auto_reset_interval_s: float = 0.2
@@ -393,6 +410,8 @@ class RTLoopConfig:
             raise ConfigError("RTLoopConfig.max_plans_per_cycle", "must be >= 1")
         if self.state_timeout_s <= self.period_s:
             raise ConfigError("RTLoopConfig.state_timeout_s", "must exceed the period")
+        if not self.sync_rest_dq > 0.0:
+            raise ConfigError("RTLoopConfig.sync_rest_dq", "must be > 0")
 
 
 # --------------------------------------------------------------------------- links
@@ -406,6 +425,7 @@ class Link(Protocol):
     welcome: dg.Welcome | None
 
     def send_hello(self) -> int: ...
+    def forget_session(self) -> None: ...
     def poll(self, max_datagrams: int = 64) -> dg.State | None: ...
     def send_setpoint(self, q: NDArray[np.float64], t: float) -> bool: ...
     def send_reset(self) -> bool: ...
@@ -622,6 +642,7 @@ class RTLoop:
             raise ValueError(f"{len(links)} links for {planner.n} robots")
         self.cfg = cfg
         self.lp = planner
+        self._lp_timed = bool(getattr(planner, "timed", False))
         self.links = list(links)
         self.clock = clock
         self.names = planner.names
@@ -646,6 +667,7 @@ class RTLoop:
         self._last_faults = [0] * n
         self._sync_reported = [False] * n
         self._fault_reported = [False] * n
+        self._rest_wait = [False] * n
         self._meas_q: list[tuple[float, ...]] = [tuple(float(x) for x in q0[i]) for i in range(n)]
         self._meas_dq: list[tuple[float, ...]] = [(0.0,) * 6 for _ in range(n)]
         self.plan_seq = [0] * n
@@ -675,6 +697,7 @@ class RTLoop:
         self.controller_faults = 0
         self.controller_lost = 0
         self.resyncs = 0
+        self.sync_rest_waits = 0
         self.states_out = 0
         self.last_error = ""
         # timing windows: the loop fills _win, the service reads _spare after a swap
@@ -828,6 +851,7 @@ class RTLoop:
             "controller_faults": self.controller_faults,
             "controller_lost": self.controller_lost,
             "resyncs": self.resyncs,
+            "sync_rest_waits": self.sync_rest_waits,
             "states_out": self.states_out,
             "notify_drops": self.notify_drops,
         }
@@ -1045,6 +1069,11 @@ class RTLoop:
         w["plans"].add(t2 - t1)
         w["update"].add(t3 - t2)
         w["send"].add(t4 - t3)
+        if self._lp_timed:
+            ss = self.lp.stage_s
+            w["kin_dist"].add(ss[0])
+            w["traj"].add(ss[1])
+            w["qp"].add(ss[2])
 
     def _push(self, item: tuple[Any, ...]) -> None:
         self._kick = True
@@ -1083,11 +1112,33 @@ class RTLoop:
                     self._stopped(i, now, Detail.SETPOINT_REJECTED, int(status), new)
             return
         if mode == LinkMode.CONNECTING:
-            if st is not None and link.session != 0:
+            if link.session != 0 and (st is not None or self._rest_wait[i]):
+                st = st if st is not None else link.state
+                if st is None:
+                    return
                 if st.status == dg.ControllerStatus.OK:
-                    self._activate(i, now, st)
+                    dq = st.dq
+                    lim = cfg.sync_rest_dq
+                    if (
+                        abs(dq[0]) <= lim and abs(dq[1]) <= lim and abs(dq[2]) <= lim
+                        and abs(dq[3]) <= lim and abs(dq[4]) <= lim and abs(dq[5]) <= lim
+                    ):  # fmt: skip
+                        self._rest_wait[i] = False
+                        self._activate(i, now, st)
+                        return
+                    if not self._rest_wait[i]:  # session open, robot still moving: wait
+                        self._rest_wait[i] = True
+                        self.sync_rest_waits += 1
+                        self._push((OUT_LOG, i, Detail.WAIT_REST, max(abs(x) for x in dq), lim))
                 elif st.status != dg.ControllerStatus.NOT_CONNECTED:
+                    self._rest_wait[i] = False
                     self._stopped(i, now, Detail.CONTROLLER_STOPPED, int(st.status), int(st.faults))
+                    return
+                if not self._sync_reported[i] and now - self._t_connect[i] > cfg.sync_timeout_s:
+                    self._sync_reported[i] = True
+                    self._fault_reported[i] = True
+                    self.controller_faults += 1
+                    self._event(i, EventKind.FAULT, now, Detail.SYNC_TIMEOUT, cfg.sync_timeout_s, 0)
                 return
             if now >= self._next_hello[i]:
                 link.send_hello()
@@ -1149,6 +1200,11 @@ class RTLoop:
         self._hold_at_measured(i)
         self._fault_reported[i] = True
         self._sync_reported[i] = True  # lost already reported; no SYNC_TIMEOUT on top
+        self._rest_wait[i] = False
+        # reconnect in a new session: resuming the old one (its STATEs may come back after a
+        # stall) would continue a stream the controller checks against the setpoints sent
+        # before the gap — seen in a soak as a rejected setpoint (VELOCITY|ACCELERATION)
+        self.links[i].forget_session()
         self._t_connect[i] = now
         self._next_hello[i] = now
         self._event(

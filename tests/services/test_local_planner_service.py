@@ -32,6 +32,7 @@ from multiflex_core.cell import CellConfig, load_cell
 from multiflex_core.clock import MonotonicClock
 from multiflex_core.local_planner import LocalPlanner, LocalPlannerConfig
 from multiflex_core.plant import PlantParams
+from multiflex_core.protocol import datagram as dg
 from multiflex_core.protocol import keys
 from multiflex_core.protocol.datagram import ControllerStatus
 from multiflex_core.protocol.messages import (
@@ -85,6 +86,22 @@ class RecordingLink(ControllerLink):
                 self.dq_at_first = np.array(self.state.dq)
             self.sent.append((np.array(q, dtype=float), meas))
         return super().send_setpoint(q, t)
+
+
+class MutingLink(ControllerLink):
+    """A ControllerLink whose receive path goes deaf while ``muted`` (datagrams read and
+    dropped): what the loop sees when the controller's process stalls and its STATEs stop."""
+
+    muted = False
+
+    def poll(self, max_datagrams: int = 64) -> dg.State | None:
+        if self.muted:
+            while True:
+                try:
+                    self._sock.recv_into(self._buf)
+                except OSError:
+                    return None
+        return super().poll(max_datagrams)
 
 
 @dataclass
@@ -167,15 +184,17 @@ def _make_loop(
     initial_q: np.ndarray | None = None,
 ) -> RTLoop:
     robots = cell.build_robots()
+    clock = MonotonicClock(spin_s=100e-6)
     lp = LocalPlanner(
         robots,
         cell.build_statics(),
         replace(LocalPlannerConfig.from_mapping(dict(cell.local_planner)), period_s=T),
+        clock=clock,  # as in the service: the planner times its stages
     )
     if initial_q is None:
         initial_q = np.array([r.home_q() for r in cell.robots])
     cfg = rt or RTLoopConfig(period_s=T)
-    return RTLoop(lp, links, MonotonicClock(spin_s=100e-6), cfg, initial_q=initial_q, hook=hook)
+    return RTLoop(lp, links, clock, cfg, initial_q=initial_q, hook=hook)
 
 
 @contextmanager
@@ -271,6 +290,15 @@ def test_plan_followed_goal_reached_and_subtask_done_once(cell: CellConfig) -> N
         for e in r.emus:
             assert e.counters.rejected_limit == 0 and e.status == ControllerStatus.OK
         assert not r.events(kind=EventKind.FAULT)
+        # the planner's own stages are timed every cycle, and they are parts of `update`
+        tok = r.loop.request_window()
+        r.wait_for(lambda: r.loop.window_ready(tok), 1.0, "window")
+        w = r.loop.take_window()
+        for stage in ("kin_dist", "traj", "qp"):
+            assert w[stage]["n"] == w["update"]["n"] > 0, stage
+            assert 0.0 < w[stage]["p50"] <= w["update"]["max"], stage
+        parts = sum(w[s]["mean"] for s in ("kin_dist", "traj", "qp"))
+        assert parts <= w["update"]["mean"] * 1.01
 
 
 def test_bad_plans_are_rejected_before_the_loop(cell: CellConfig) -> None:
@@ -424,7 +452,10 @@ def test_restart_resyncs_without_a_setpoint_jump(cell: CellConfig) -> None:
         rb = Rig(cell, b, emus, links_b)
         rb.wait_for(lambda: all(m == LinkMode.ACTIVE for m in b.mode), 5.0, "sync B")
         rb.wait_for(lambda: len(links_b[0].sent) >= 5, 2.0, "setpoints")
-        assert np.max(np.abs(links_b[0].dq_at_first)) > 0.05  # resynced while still moving
+        # the controller answered while the robot still braked: B waited for it to come to
+        # rest before taking over (a moving robot would be anchored behind its measured state)
+        assert b.counters()["sync_rest_waits"] >= 1
+        assert np.max(np.abs(links_b[0].dq_at_first)) <= b.cfg.sync_rest_dq
         q_sp, q_meas = links_b[0].sent[0]
         assert q_meas is not None
         dq_max = models[0].dq_max
@@ -442,6 +473,40 @@ def test_restart_resyncs_without_a_setpoint_jump(cell: CellConfig) -> None:
             lp_loop.close()
         for e in emus:
             e.stop()
+
+
+def test_lost_controller_is_reconnected_in_a_new_session(cell: CellConfig) -> None:
+    """Soak defect: STATEs stopped for > state_timeout while the robot moved (the
+    controller's process stalled); the loop declared the controller lost, then took the old
+    session's STATEs that came back as a reconnect and resumed the stream from the measured
+    (held) state — checked by the controller against the setpoints before the gap, it was
+    rejected (VELOCITY|ACCELERATION). The loop must open a new session and take over only
+    once the robot is at rest."""
+    rt = RTLoopConfig(period_s=T, state_timeout_s=0.06)
+    with rig(cell, watchdog=1000, rt=rt, link_cls=MutingLink) as r:
+        link = r.loop.links[0]
+        assert isinstance(link, MutingLink)
+        old_session = link.session
+        r.plan(0, _goal(cell, 0, 80.0))
+        r.wait_for(lambda: np.max(np.abs(r.emus[0].joint_state()[1])) > 1.0, 3.0, "moving fast")
+        link.muted = True
+        r.wait_for(lambda: r.events(0, EventKind.CONTROLLER_LOST), 2.0, "controller lost")
+        link.muted = False
+        r.wait_for(lambda: r.events(0, EventKind.RECOVERED), 3.0, "RECOVERED")
+        assert link.session not in (0, old_session)
+        time.sleep(0.1)  # setpoints flow again
+        assert r.loop.mode[0] == LinkMode.ACTIVE
+        assert r.emus[0].counters.rejected_limit == 0
+        assert r.emus[0].status == ControllerStatus.OK and not r.emus[0].faults
+        assert not r.events(0, EventKind.FAULT)
+        q_meas = r.emus[0].joint_state()[0]
+        assert np.all(np.abs(link.state.q - q_meas) < 1e-3)  # following, no jump
+        # a plan after the reconnect is executed
+        seq = r.plan(0, _goal(cell, 0, 10.0))
+        r.wait_for(
+            lambda: [e for e in r.events(0, EventKind.SUBTASK_DONE) if e[3] == seq], 6.0, "done"
+        )
+        assert r.emus[0].counters.rejected_limit == 0
 
 
 def test_overruns_are_counted_never_absorbed(cell: CellConfig) -> None:
