@@ -122,6 +122,12 @@ class HdrHistogram:
                 lo, hi = self.bucket_bounds_ns(i)
                 yield lo, hi, c
 
+    def count_above_s(self, x_s: float) -> int:
+        """How many recorded values exceed ``x_s`` [s] (buckets whose lower bound is at or
+        above it count whole: exact to the bucket resolution)."""
+        v = int(x_s * 1e9)
+        return sum(c for lo, _hi, c in self.nonzero() if lo >= v)
+
     def quantiles_s(self, ps: Sequence[float]) -> list[float]:
         """Quantiles [s] for the probabilities ``ps`` (NaN when empty)."""
         if self.n == 0:

@@ -12,6 +12,11 @@ Figures and where they come from
                                  generation), ``update`` (kinematics, distances, collision
                                  rows, trajectory sampling and the QP of every robot),
                                  ``send`` (setpoints out, events, decimated states)
+``kin_dist_*``, ``traj_*``,      ``update`` split by the local planner itself, timed with
+``qp_*`` (µs)                    the loop's clock inside the RT thread, every cycle (summed
+                                 over the robots): kinematics + distances + collision rows,
+                                 trajectory sample + reference scaling, QP; ``io_*``: the
+                                 loop's controller I/O (``read`` + ``send`` stages)
 ``stage_profile_us``             ``update`` split by :mod:`services.soak.profile` after the
                                  run (same code, in-process, normal priority): kinematics,
                                  distances + collision rows, trajectory sample, QP (per
@@ -20,6 +25,9 @@ Figures and where they come from
 ``setpoint_interarrival_*_us``   at the controller emulators: time between consecutive
                                  in-order setpoints (0.8 % buckets; the worst robot);
                                  ``setpoint_jitter_*_us`` = ``|Δt − T|``
+``gaps_over_3T``                 setpoints that arrived more than 3 periods after the
+                                 previous one (all robots): what a strict 3-period watchdog
+                                 would have tripped on, whatever the run's watchdog was
 ``seq_gaps``, ``late_setpoints``  setpoint numbers never received / received out of order
 ``watchdog_trips``, ``rejected_limit``  protective stops; setpoints failing a limit check
 ``plan_latency_*_us``            plan on Zenoh → the local planner's ``plan_accepted``
@@ -50,7 +58,8 @@ ONE_LINE_KEYS = (
     "setpoint_interarrival_max_us", "setpoint_jitter_p999_us", "watchdog_trips", "seq_gaps",
     "late_setpoints", "rejected_limit", "jobs_completed", "jobs_failed", "plans_completed",
     "plan_latency_p50_us", "plan_latency_p99_us", "rss_growth_mb", "min_separation_m",
-    "clearance_violations", "qp_fallbacks", "restarts", "drive",
+    "clearance_violations", "qp_fallbacks", "restarts", "drive", "watchdog_periods",
+    "gaps_over_3T", "kin_dist_p99_us", "traj_p99_us", "qp_p99_us", "io_p99_us",
 )  # fmt: skip
 """The keys of the one-object ``--json`` output, in order."""
 
@@ -182,7 +191,7 @@ def build_report(c: dict[str, Any], rss_warmup_s: float = 10.0) -> dict[str, Any
         # more
         "wake_n": wake.get("n"),
         "compute_p999_us": _r(comp.get("p999")),
-        "stage_us": {s: {q: _r(v) for q, v in timing[s].items()} for s in ("read", "plans", "update", "send", "io_step") if s in timing},
+        "stage_us": {s: {q: _r(v) for q, v in timing[s].items()} for s in ("read", "plans", "update", "send", "kin_dist", "traj", "qp", "io_step") if s in timing},
         "setpoint_interarrival_us": {r: {q: _r(v) for q, v in s.items()} for r, s in inter.items()},
         "setpoint_jitter_us": {r: {q: _r(v) for q, v in s.items()} for r, s in jit.items()},
         "controller_counters": csum,
@@ -215,6 +224,14 @@ def build_report(c: dict[str, Any], rss_warmup_s: float = 10.0) -> dict[str, Any
         "load_avg_end": [round(x, 2) for x in obs.load_avg_end],
     }  # fmt: skip
     inter_hist = _merge_hists([d.get("tap", {}).get("interarrival_hist") for d in emus.values()])
+    summary["watchdog_periods"] = cfg.get("watchdog_periods")
+    summary["gaps_over_3T"] = (
+        inter_hist.count_above_s(3.0 * cfg["period_ms"] * 1e-3) if inter_hist is not None else None
+    )
+    for st in ("kin_dist", "traj", "qp"):
+        summary[f"{st}_p99_us"] = _r(timing.get(st, {}).get("p99"))
+    io = [timing[k]["p99"] for k in ("read", "send") if "p99" in timing.get(k, {})]
+    summary["io_p99_us"] = _r(float(sum(io))) if io else None  # an upper bound of read + send
     report: dict[str, Any] = {
         "kind": "soak",
         "service": "local_planner",

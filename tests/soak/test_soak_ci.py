@@ -77,6 +77,14 @@ def test_histogram_is_fixed_size_and_accurate() -> None:
     assert g.counts == h.counts and g.quantiles_s((0.5, 0.999)) == h.quantiles_s((0.5, 0.999))
     g.merge(h)
     assert g.n == 2 * h.n and g.quantile_s(0.5) == h.quantile_s(0.5)
+    # values above a threshold (the "would trip a 3-period watchdog" count), to one bucket
+    for thr in (4.2e-3, 4.5e-3, 1e-4):
+        exact = int(np.sum(x > thr))
+        slack = int(np.sum((x > thr / (1 + 2 ** -(h.sub_bits - 1))) & (x <= thr)))
+        got = h.count_above_s(thr)
+        assert exact - int(np.sum((x > thr) & (x < thr * (1 + 2 ** -(h.sub_bits - 1))))) <= got
+        assert got <= exact + slack
+    assert h.count_above_s(x.max() * 2) == 0 and h.count_above_s(0.0) == h.n
 
 
 def test_soak_manifest_loads_in_the_supervisor(tmp_path: Path) -> None:
@@ -134,7 +142,9 @@ def test_soak_60s_at_4ms_holds_the_functional_invariants(tmp_path: Path) -> None
         f"{fig['setpoint_interarrival_p50_us']} p99.9 {fig['setpoint_interarrival_p999_us']} max "
         f"{fig['setpoint_interarrival_max_us']} µs, jitter p99.9 {fig['setpoint_jitter_p999_us']} µs; "
         f"plan latency p50 {fig['plan_latency_p50_us']} p99 {fig['plan_latency_p99_us']} µs; "
-        f"jobs {fig['jobs_completed']}; RSS growth {fig['rss_growth_mb']} MiB; load {s['load_avg_end']}"
+        f"jobs {fig['jobs_completed']}; RSS growth {fig['rss_growth_mb']} MiB; load {s['load_avg_end']}; "
+        f"stage p99 kin+dist {fig['kin_dist_p99_us']} traj {fig['traj_p99_us']} qp {fig['qp_p99_us']} "
+        f"io {fig['io_p99_us']} µs; setpoint gaps > 3T {fig['gaps_over_3T']}"
     )
     why = f"\n{res.stderr[-3000:]}"
     assert fig["drive"] == "jobs", why
@@ -150,5 +160,10 @@ def test_soak_60s_at_4ms_holds_the_functional_invariants(tmp_path: Path) -> None
         "rss_by_process"
     ]
     assert fig["invariants_ok"] is True and res.returncode == 0, why
+    # the RT thread timed the local planner's own stages every cycle (parts of `update`)
+    for st in ("kin_dist", "traj", "qp"):
+        assert s["stage_us"][st]["n"] == s["stage_us"]["update"]["n"] == fig["cycles"], st
+        assert 0 < fig[f"{st}_p99_us"] <= s["stage_us"]["update"]["max"], st
+    assert fig["watchdog_periods"] == watchdog and fig["gaps_over_3T"] is not None
     for name in ("jitter.png", "lateness.png", "rss.png"):
         assert (out / name).stat().st_size > 10_000
