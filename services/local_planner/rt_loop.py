@@ -826,6 +826,22 @@ class RTLoop:
         """Summaries [µs] since start, over the windows taken so far."""
         return {s: h.summary_us() for s, h in self._total.hists.items()}
 
+    def totals_bins(
+        self, stages: tuple[str, ...] = ("wake_late", "compute")
+    ) -> dict[str, list[list[float]]]:
+        """The run-total histograms of ``stages`` as ``[[lower_us, upper_us, count], …]`` of
+        the non-empty buckets (for plots and offline percentiles; fixed size)."""
+        out: dict[str, list[list[float]]] = {}
+        for s in stages:
+            h = self._total.hists[s]
+            rows = []
+            for i, c in enumerate(h.counts):
+                if c:
+                    lo = _UPPER_NS[i - 1] if i else 0  # buckets are contiguous
+                    rows.append([lo * 1e-3, _UPPER_NS[i] * 1e-3, c])
+            out[s] = rows
+        return out
+
     def counters(self) -> dict[str, int]:
         """Loop counters since start (plus the planner's, as of the last window swap)."""
         lpc = self._lp_counters

@@ -531,6 +531,7 @@ class LocalPlannerService:
             "modes": [m.name.lower() for m in self.rt.mode],
             "rt": self.rt.rt.as_dict(),
             "timing_us": {**self.rt.totals(), "io_step": self._io_total.summary_us()},
+            "histograms_us": self.rt.totals_bins(),
             "counters": self.counters(),
             "gc_collect_us_max": self.gc_collect_us_max,
             "gc_collected_at_exit": self._gc_at_exit,

@@ -256,6 +256,7 @@ def build_report(c: dict[str, Any], rss_warmup_s: float = 10.0) -> dict[str, Any
         },
         "run_dir": c.get("run_dir"),
         "stage_profile": c.get("stage_profile"),
+        "lp_histograms_us": lp.get("histograms_us"),
     }
     if inter_hist is not None:
         edges, counts = inter_hist.edges_counts_us()
@@ -317,7 +318,8 @@ def _figure(w: float, h: float) -> Any:
 
 
 def write_plots(out_dir: Path, report: dict[str, Any]) -> list[Path]:
-    """``jitter.png`` (setpoint inter-arrival and jitter histograms, log scale),
+    """``jitter.png`` (setpoint inter-arrival and jitter histograms at the controllers, and
+    the RT loop's wake-lateness histogram, log scales),
     ``lateness.png`` (the loop's wake-lateness percentiles per telemetry window) and
     ``rss.png`` (RSS of every process over time). Returns the files written."""
     import matplotlib
@@ -328,9 +330,24 @@ def write_plots(out_dir: Path, report: dict[str, Any]) -> list[Path]:
     s = report["summary"]
     ctl = report.get("controllers", {})
     # --- jitter
-    fig = _figure(11.0, 4.2)
-    ax1, ax2 = fig.subplots(1, 2)
+    fig = _figure(15.0, 4.2)
+    ax1, ax2, ax3 = fig.subplots(1, 3)
     any_hist = False
+    wake_bins = (report.get("lp_histograms_us") or {}).get("wake_late") or []
+    if wake_bins:
+        lo = [max(b[0], 0.1) for b in wake_bins]
+        hi = [b[1] for b in wake_bins]
+        ax3.bar(lo, [b[2] for b in wake_bins], width=[h - l for l, h in zip(lo, hi, strict=True)],
+                align="edge", color="#1f4e79", label="RT loop")  # fmt: skip
+        ax3.set_xscale("log")
+        ax3.set_yscale("log")
+        ax3.set_xlabel("wake lateness of the RT loop (actual − deadline) [µs]")
+        ax3.set_ylabel("cycles")
+        for q, ls in (("wake_p99_us", "--"), ("wake_p999_us", "-.")):
+            if s.get(q):
+                ax3.axvline(s[q], color="#c00000", ls=ls, lw=0.9, label=f"{q[5:-3]} {s[q]:.0f} µs")
+        ax3.grid(True, which="both", alpha=0.25)
+        ax3.legend(fontsize=8)
     for r, d in ctl.items():
         for ax, key in ((ax1, "interarrival_hist"), (ax2, "jitter_hist")):
             hd = d.get(key)
@@ -341,7 +358,7 @@ def write_plots(out_dir: Path, report: dict[str, Any]) -> list[Path]:
                 e = [max(x, 0.1) for x in e]
             ax.stairs(cnt, e, label=r, lw=1.2)
             any_hist = True
-    if any_hist:
+    if any_hist or wake_bins:
         ax1.set_yscale("log")
         ax1.set_xlabel("setpoint inter-arrival at the controller [µs]")
         ax1.set_ylabel("setpoints")
@@ -359,8 +376,9 @@ def write_plots(out_dir: Path, report: dict[str, Any]) -> list[Path]:
             ax.grid(True, which="both", alpha=0.25)
             ax.legend(fontsize=8)
         fig.suptitle(
-            f"setpoint jitter at the controllers, T = {report['period_ms']:g} ms — inter-arrival "
-            f"p99.9 {s.get('setpoint_interarrival_p999_us')} µs, max {s.get('setpoint_interarrival_max_us')} µs",
+            f"jitter, T = {report['period_ms']:g} ms — setpoint inter-arrival at the controllers "
+            f"p99.9 {s.get('setpoint_interarrival_p999_us')} µs, max {s.get('setpoint_interarrival_max_us')} µs; "
+            f"RT loop wake lateness p99.9 {s.get('wake_p999_us')} µs, max {s.get('wake_max_us')} µs",
             fontsize=10,
         )
         fig.tight_layout()

@@ -299,6 +299,14 @@ def test_plan_followed_goal_reached_and_subtask_done_once(cell: CellConfig) -> N
             assert 0.0 < w[stage]["p50"] <= w["update"]["max"], stage
         parts = sum(w[s]["mean"] for s in ("kin_dist", "traj", "qp"))
         assert parts <= w["update"]["mean"] * 1.01
+        # the run totals as fixed-size histogram bins (for the soak's plots)
+        bins = r.loop.totals_bins()
+        for stage in ("wake_late", "compute"):
+            rows = bins[stage]
+            assert sum(c for _, _, c in rows) == r.loop.totals()[stage]["n"] > 0
+            assert all(lo < hi for lo, hi, _ in rows)
+            assert all(a[1] <= b[0] for a, b in zip(rows, rows[1:]))  # ascending, disjoint
+            assert rows[-1][1] >= r.loop.totals()[stage]["max"]
 
 
 def test_bad_plans_are_rejected_before_the_loop(cell: CellConfig) -> None:
