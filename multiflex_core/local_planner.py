@@ -903,3 +903,35 @@ class LocalPlanner:
             dmin = min(dmin, dm)
         b.d_robot = dmin
         return dmin
+
+    # ------------------------------------------------------------------ start-up
+    def warm_up(self) -> None:
+        """Run every kernel of the hot path once, without changing the planner's state.
+
+        The collision-row kernels (pair collection, point Jacobians, object velocities, row
+        assembly, closing speed, relaxation) run only when a pair is within d_react; on
+        their first call numba loads them from its cache (measured: a 27 ms first cycle
+        in a soak, an overrun). Here every pair is taken as near (d_react = 1 km for one
+        pass), so each kernel runs; the rows are thrown away and the counters and
+        per-robot memory (closing-speed scale, nearest-robot distance) are restored.
+        Call it before the first deadline (the RT process does, in its warm-up).
+        """
+        import dataclasses
+
+        saved = self.cfg
+        relaxed = self.relaxed_rows
+        keep = [(b.closing, b.d_robot) for b in self._buf]
+        try:
+            self.cfg = dataclasses.replace(saved, d_react=1e3, d_react_static=1e3)
+            for i, r in enumerate(self.robots):
+                r.update(self.q[i])
+                self._caps[i][:] = r.capsules_cached()
+            for i in range(self.n):
+                self._rows(i)
+                self._min_distance_only(i)
+        finally:
+            self.cfg = saved
+            self.relaxed_rows = relaxed
+            for b, (closing, d_robot) in zip(self._buf, keep, strict=True):
+                b.closing = closing
+                b.d_robot = d_robot

@@ -935,8 +935,15 @@ class RTLoop:
 
     def _warmup(self) -> None:
         """Exercise every code path of a cycle once before the first deadline: the first
-        ``set_plan`` / trajectory sample / QP call load JIT kernels (measured: 13 ms)."""
+        ``set_plan`` / trajectory sample / QP call load JIT kernels (measured: 13 ms), and
+        the collision-row kernels, which run only with a pair within d_react, load on the
+        first near approach (measured: a 27 ms cycle) — ``LocalPlanner.warm_up`` runs them."""
         lp, inp, out = self.lp, self.inp, self.out
+        warm_up = getattr(lp, "warm_up", None)
+        if warm_up is not None:
+            for i in range(self.n):  # the assumed state until the controllers answer
+                lp.resync(i, inp.q[i])
+            warm_up()
         w = _Window()
         clock = self.clock
         cycles = max(1, self.cfg.warmup_cycles)
