@@ -509,7 +509,7 @@ class PlannerService:
                 ]
                 runner = tg.create_task(self._job_runner(), name="job_runner")
                 await stop.wait()
-                log.info("planner stopping")
+                log.info("planner stopping; counters %s", dict(self.counters))
                 # the runner ends the running job (bounded), then everything else is cancelled
                 self._queue_event.set()
                 done, _ = await asyncio.wait({runner}, timeout=10.0)
