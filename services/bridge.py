@@ -453,20 +453,38 @@ class Bridge:
     # ---- publishing
 
     def publisher(
-        self, key: str, *, express: bool = True, priority: zenoh.Priority | None = None
+        self,
+        key: str,
+        *,
+        express: bool = True,
+        priority: zenoh.Priority | None = None,
+        must_arrive: bool = False,
     ) -> zenoh.Publisher:
-        """Declare a publisher (``put(bytes)`` is non-blocking under the default DROP
-        congestion control). ``express`` sends without batching (lower latency)."""
+        """Declare a publisher. ``express`` sends without batching (lower latency).
+
+        Streams that the next sample supersedes (states, telemetry) keep Zenoh's default
+        DROP congestion control: ``put(bytes)`` never blocks, and a sample is dropped when
+        the transmission queue is full. ``must_arrive`` (plans, events: each one counts,
+        none is repeated) uses BLOCK instead — ``put`` waits for room in the queue rather
+        than dropping; call it off the RT thread (the services publish from asyncio).
+        Measured: with DROP, a 70 s soak at 1 ms lost 7 SUBTASK_DONE events (the planner
+        recovered each after its 2 s stall check)."""
         kwargs: dict[str, Any] = {"express": express}
         if priority is not None:
             kwargs["priority"] = priority
+        if must_arrive:
+            kwargs["congestion_control"] = zenoh.CongestionControl.BLOCK
         pub = self.session.declare_publisher(key, **kwargs)
         self._declared.append(pub)
         return pub
 
-    def put(self, key: str, payload: bytes) -> None:
-        """One-off publication (prefer :meth:`publisher` for a stream)."""
-        self.session.put(key, payload)
+    def put(self, key: str, payload: bytes, *, must_arrive: bool = False) -> None:
+        """One-off publication (prefer :meth:`publisher` for a stream); ``must_arrive``:
+        BLOCK congestion control, as in :meth:`publisher`."""
+        if must_arrive:
+            self.session.put(key, payload, congestion_control=zenoh.CongestionControl.BLOCK)
+        else:
+            self.session.put(key, payload)
 
     # ---- subscribing
 

@@ -277,7 +277,9 @@ class LocalPlannerService:
         session = bridge.session
         for name in self.names:
             self._state_pubs.append(bridge.publisher(keys.robot_state(cell, name)))
-            self._event_pubs.append(bridge.publisher(keys.robot_event(cell, name)))
+            self._event_pubs.append(
+                bridge.publisher(keys.robot_event(cell, name), must_arrive=True)
+            )
             self._plan_subs.append(
                 session.declare_subscriber(
                     keys.robot_plan(cell, name), zenoh.handlers.FifoChannel(_PLAN_QUEUE)

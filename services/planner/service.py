@@ -472,7 +472,7 @@ class PlannerService:
         self._stop = stop
         br = self.bridge
         for r in self.robots:
-            self._plan_pub[r] = br.publisher(keys.robot_plan(self.cell_name, r))
+            self._plan_pub[r] = br.publisher(keys.robot_plan(self.cell_name, r), must_arrive=True)
         subs = {
             "states": br.subscribe(keys.robot_state_all(self.cell_name), maxsize=4096),
             "events": br.subscribe(keys.robot_event_all(self.cell_name), maxsize=4096),
@@ -821,7 +821,11 @@ class PlannerService:
 
     def _publish_status(self, job: _Job) -> None:
         try:
-            self.bridge.put(keys.job_status(self.cell_name, job.job_id), job.status_msg().encode())
+            self.bridge.put(
+                keys.job_status(self.cell_name, job.job_id),
+                job.status_msg().encode(),
+                must_arrive=True,  # the final status is what a client waits for
+            )
         except Exception as exc:
             log.warning("could not publish the status of %s: %s", job.job_id, exc)
 

@@ -593,7 +593,10 @@ class SoakRunner:
         assert self.cell_path is not None
         cell = load_cell(self.cell_path)
         offset = np.radians([25.0, 12.0, -18.0, 20.0, -15.0, 30.0])
-        pubs = {r: bridge.publisher(keys.robot_plan(self.cell_name, r)) for r in self.robots}
+        pubs = {
+            r: bridge.publisher(keys.robot_plan(self.cell_name, r), must_arrive=True)
+            for r in self.robots
+        }
         seq = {r: 0 for r in self.robots}
         at_goal = {r: False for r in self.robots}
         t_sent = {r: 0.0 for r in self.robots}
