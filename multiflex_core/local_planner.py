@@ -52,7 +52,7 @@ import numba
 import numpy as np
 from numpy.typing import NDArray
 
-from .local_qp import LocalQP, LocalQPConfig, QPStatus
+from .local_qp import LocalQP, LocalQPConfig, QPStatus, joint_box
 from .trajectory import Trajectory, plan_lspb
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -125,6 +125,11 @@ class LocalPlannerConfig:
         oscillation_rad: a reactive motion whose distance to its goal (∞-norm) grows by more
             than this after having shrunk counts one oscillation (advancing and retreating
             without reaching the goal, the paper's failure mode of pure reactive planning).
+        escape_decel_mps2: a collision row that joint-wise full braking cannot satisfy (the
+            robot comes in too fast, or it is inside d_eq) is relaxed to ask for this much
+            deceleration / acceleration away along the row per period, within what the joint
+            limits give (``_relax_rows``) [m/s²]. Before, such a row only asked for joint-wise
+            braking: a robot at rest inside d_eq never retreated.
     """
 
     period_s: float = 0.004
@@ -148,6 +153,7 @@ class LocalPlannerConfig:
     brake_decel_mps2: float = 3.0
     slow_min_scale: float = 0.2
     oscillation_rad: float = 0.05
+    escape_decel_mps2: float = 3.0
 
     @classmethod
     def from_mapping(cls, m: dict[str, object] | None) -> LocalPlannerConfig:
@@ -348,35 +354,112 @@ def _relax_rows(
     ddq_max: NDArray[np.float64],
     T: float,
     margin: float,
+    a_esc: float,
+    work: NDArray[np.float64],
 ) -> int:
-    """Keep the QP feasible: no row may exclude the full-braking command.
+    """Keep the QP feasible with the most separation one period can give.
 
-    Let ``x_b`` be joint-wise full braking, ``q̇ − clip(q̇, ±q̈_max T)``, clipped into the
-    QP's box on q̇[k+1]. A row that asks for more separation speed than ``x_b`` gives (the
-    robot comes in faster than it can stop, or another robot pushes in) is lowered to
-    ``G_k·x_b + margin``. Then ``x_b`` satisfies every row at once, so the QP is always
-    feasible and never does worse than braking; rows that ``x_b`` already satisfies are
-    unchanged. Returns the number of rows relaxed.
+    The QP's box on q̇[k+1] (position, velocity and acceleration limits and the
+    braking-distance bound, as :func:`multiflex_core.local_qp._prepare` builds it) is
+    rebuilt here. A row is *violated* when joint-wise full braking ``x_b`` (``q̇ −
+    clip(q̇, ±q̈_max T)``, in the box) does not satisfy it: the robot comes in faster than
+    it can stop, another robot pushes in, or the pair is inside d_eq and the robot is
+    slow. Lowering such a row to ``G_k·x_b`` (what this did before) asks only for
+    joint-wise braking — a robot at rest inside d_eq was never asked to retreat, and a
+    robot whose joints brake against each other along d̂ was hardly slowed down at all.
+
+    Instead the violated rows' escape direction ``c = Σ_k viol_k·G_k/‖G_k‖`` gives the
+    box corner ``x_e`` that separates fastest along ``c`` (every joint with ``c_j ≠ 0``
+    at its bound); the relaxation point is ``x_r = x_b + λ(x_e − x_b)`` with the largest
+    ``λ ∈ [0, 1]`` that keeps every row ``x_b`` satisfies satisfied. A violated row is
+    lowered to ``max(G_k·x_r, min(G_k·x_b, G_k·q̇ − a_esc·T)) + margin``: it asks for
+    ``a_esc`` of deceleration (or acceleration away) along d̂ per period — the same
+    response at any period T — never for less than joint-wise braking and never for
+    more than ``x_r`` gives. ``x_r`` satisfies every row at once and lies in the box, so
+    the QP is always feasible. Rows that ``x_b`` satisfies are unchanged; with
+    ``λ = 0`` this is the old braking relaxation. ``work``: (4, 6) scratch (no
+    allocation). Returns the number of rows relaxed.
     """
-    relaxed = 0
-    xb = np.empty(6)
+    xb = work[0]
+    xr = work[1]
+    lo = work[2]
+    hi = work[3]
     for j in range(6):
         a = ddq_max[j] * T
         v = dq[j]
+        # the QP's box, with its braking-distance bound (the one definition: local_qp)
+        lj, hj = joint_box(q[j], v, q_min[j], q_max[j], dq_max[j], ddq_max[j], T, True)
+        if lj > hj:
+            lj = hj
+        lo[j] = lj
+        hi[j] = hj
         x = v - (a if v > a else (-a if v < -a else v))
-        lo = max(-dq_max[j], v - a, (q_min[j] - q[j]) / T)
-        hi = min(dq_max[j], v + a, (q_max[j] - q[j]) / T)
-        if lo > hi:
-            lo = hi
-        xb[j] = lo if x < lo else (hi if x > hi else x)
+        xb[j] = lj if x < lj else (hj if x > hj else x)
+        xr[j] = 0.0  # escape direction c
+    n_viol = 0
     for k in range(n):
         g = 0.0
+        nrm2 = 0.0
         for j in range(6):
             g += G[k, j] * xb[j]
-        if h[k] < g + margin:
-            if h[k] < g - 1e-4:
-                relaxed += 1
-            h[k] = g + margin
+            nrm2 += G[k, j] * G[k, j]
+        viol = g + margin - h[k]
+        if viol > 0.0 and nrm2 > 1e-18:
+            n_viol += 1
+            w = viol / math.sqrt(nrm2)
+            for j in range(6):
+                xr[j] += w * G[k, j]
+    if n_viol == 0:
+        return 0
+    # x_e - x_b into xr (the direction of the relaxation point from x_b)
+    for j in range(6):
+        c = xr[j]
+        if c > 0.0:
+            xr[j] = lo[j] - xb[j]
+        elif c < 0.0:
+            xr[j] = hi[j] - xb[j]
+        else:
+            xr[j] = 0.0
+    lam = 1.0
+    for k in range(n):
+        g = 0.0
+        gd = 0.0
+        for j in range(6):
+            g += G[k, j] * xb[j]
+            gd += G[k, j] * xr[j]
+        room = h[k] - g
+        if room >= margin and gd > 0.0:  # a row x_b satisfies: keep it satisfied
+            lk = 0.999 * (room - 0.5 * margin) / gd
+            if lk < lam:
+                lam = lk
+    if lam < 0.0:
+        lam = 0.0
+    for j in range(6):
+        x = xb[j] + lam * xr[j]
+        xr[j] = lo[j] if x < lo[j] else (hi[j] if x > hi[j] else x)
+    relaxed = 0
+    for k in range(n):
+        g = 0.0
+        gb = 0.0
+        gv = 0.0
+        for j in range(6):
+            g += G[k, j] * xr[j]
+            gb += G[k, j] * xb[j]
+            gv += G[k, j] * dq[j]
+        if h[k] < gb + margin:  # violated at x_b
+            # demand at most a_esc of deceleration along the row (never less than braking,
+            # never more than x_r can give)
+            hn = gv - a_esc * T
+            if hn > gb + margin:
+                hn = gb + margin
+            if hn < g + margin:
+                hn = g + margin
+            if h[k] < hn:
+                if h[k] < hn - 1e-4:
+                    relaxed += 1
+                h[k] = hn
+        elif h[k] < g + margin:
+            h[k] = g + margin  # round-off only: λ keeps x_r inside the rows x_b satisfies
     return relaxed
 
 
@@ -497,6 +580,8 @@ class _RobotBuffers:
     slow_lag: int = 0  # periods the reference waited for a lagging robot
     slow_closing: int = 0  # periods the reference was slowed by speed and separation
     extra: dict[str, float] = field(default_factory=dict)
+    # _relax_rows scratch (allocated once, with the buffers)
+    relax_work: NDArray[np.float64] = field(default_factory=lambda: np.zeros((4, 6)))
 
 
 class LocalPlanner:
@@ -877,8 +962,9 @@ class LocalPlanner:
         _assemble_rows(n, b.buf_d, b.buf_n, b.buf_dr, b.J, b.v_r, cfg.alpha, cfg.d_eq, b.G, b.h)
         b.closing = _closing_speed(n, b.buf_src, b.buf_d, b.G, self.dq[i], b.buf_n, b.v_r, cfg.d_eq, cfg.brake_decel_mps2)
         self.relaxed_rows += _relax_rows(
-            n, b.G, b.h, self.q[i], self.dq[i], r.q_min, r.q_max, r.dq_max, r.ddq_max, self.T, 1e-6
-        )
+            n, b.G, b.h, self.q[i], self.dq[i], r.q_min, r.q_max, r.dq_max, r.ddq_max, self.T, 1e-6,
+            cfg.escape_decel_mps2, b.relax_work,
+        )  # fmt: skip
         return n, dmin
 
     def _min_distance_only(self, i: int) -> float:

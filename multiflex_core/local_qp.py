@@ -359,6 +359,31 @@ def _decelerate(q, dq, T, lim, dq_out):  # pragma: no cover - numba
         dq_out[j] = v
 
 
+@numba.njit(cache=True, inline="always")
+def joint_box(
+    q: float, dq: float, q_min: float, q_max: float, dq_max: float, ddq_max: float, T: float,
+    brake: bool,
+) -> tuple[float, float]:  # pragma: no cover - numba
+    """The box ``[lo, hi]`` on one joint's q̇[k+1] [rad/s]: position (through
+    ``q + q̇[k+1]·T``), velocity and acceleration limits, and with ``brake`` the
+    braking-distance bound — from q[k+1] the joint must still stop before its limit,
+    ``v ≤ B(D) = a·(−T/2 + sqrt(T²/4 + 2D/a))`` with D the room left (the inverse of
+    ``D = v²/(2a) + vT/2`` for discrete braking), never tighter than full braking.
+    May come out crossed (``lo > hi``) when the state is already beyond a limit."""
+    a = ddq_max * T
+    lj = max(max((q_min - q) / T, -dq_max), dq - a)
+    hj = min(min((q_max - q) / T, dq_max), dq + a)
+    if brake:
+        m = 0.125 * ddq_max * T * T  # the last, fractional braking step
+        d_hi = q_max - q - m
+        d_lo = q - q_min - m
+        b_hi = ddq_max * (-0.5 * T + math.sqrt(0.25 * T * T + 2.0 * max(d_hi, 0.0) / ddq_max))
+        b_lo = ddq_max * (-0.5 * T + math.sqrt(0.25 * T * T + 2.0 * max(d_lo, 0.0) / ddq_max))
+        hj = min(hj, max(b_hi, dq - a))
+        lj = max(lj, min(-b_lo, dq + a))
+    return lj, hj
+
+
 @numba.njit(cache=True)
 def _prepare(
     q, dq, q_d, dq_d, G, h, n_rows, T, c_scale, lim, gain, vec, Gs, hs, lu, Ax2d, iinfo, brake
@@ -382,21 +407,7 @@ def _prepare(
         vs = c_scale * (dq[j] + 0.5 * T * c)
         vec[0, j] = vs
         vec[3, j] = -vs
-        a = lim[3, j] * T
-        lj = max(max((lim[0, j] - q[j]) / T, -lim[2, j]), dq[j] - a)
-        hj = min(min((lim[1, j] - q[j]) / T, lim[2, j]), dq[j] + a)
-        if brake:
-            # braking-distance bound: from q[k+1] the joint must still stop before its limit,
-            # v <= B(D) = a·(−T/2 + sqrt(T²/4 + 2D/a)) with D the room left (the inverse of
-            # D = v²/(2a) + vT/2 for discrete braking); never tighter than full braking.
-            am = lim[3, j]
-            m = 0.125 * am * T * T  # the last, fractional braking step
-            d_hi = lim[1, j] - q[j] - m
-            d_lo = q[j] - lim[0, j] - m
-            b_hi = am * (-0.5 * T + math.sqrt(0.25 * T * T + 2.0 * max(d_hi, 0.0) / am))
-            b_lo = am * (-0.5 * T + math.sqrt(0.25 * T * T + 2.0 * max(d_lo, 0.0) / am))
-            hj = min(hj, max(b_hi, dq[j] - a))
-            lj = max(lj, min(-b_lo, dq[j] + a))
+        lj, hj = joint_box(q[j], dq[j], lim[0, j], lim[1, j], lim[2, j], lim[3, j], T, brake)
         if lj > hj and lj - hj <= _BOX_TOL * (1.0 + abs(hj)):
             lj = hj = 0.5 * (lj + hj)  # a box collapsed to a point, crossed by round-off
         vec[1, j] = lj

@@ -175,3 +175,110 @@ def test_oscillation_is_detected_and_counted(cell):
         lp.dq[0] = 0.0
         _run(lp, plants, params, cfg, 60)
     assert lp.counters()["oscillations"] >= 2
+
+
+def _robot_distance(robots, qs):
+    """Smallest capsule–capsule distance between robot 0 and robot 1 at joints qs."""
+    from multiflex_core.geometry import all_pairs_capsule_capsule
+
+    caps = []
+    for r, q in zip(robots, qs, strict=True):
+        r.update(q)
+        caps.append(r.capsules_cached().copy())
+    na, nb = caps[0].shape[0], caps[1].shape[0]
+    D, PA, PB = np.zeros((na, nb)), np.zeros((na, nb, 3)), np.zeros((na, nb, 3))
+    all_pairs_capsule_capsule(caps[0], robots[0].capsule_radius, caps[1], robots[1].capsule_radius, D, PA, PB)
+    return float(D[np.outer(robots[0].capsule_active, robots[1].capsule_active)].min())
+
+
+@pytest.mark.parametrize("period_ms", [1.0, 4.0])
+def test_robots_at_rest_inside_d_eq_retreat(cell, period_ms):
+    """Two holding robots 2.8 cm apart (inside d_eq) must separate to d_eq − mu, at any period.
+
+    Regression: the relaxation lowered every row that joint-wise full braking violates to
+    what braking gives — for a robot at rest that is "do not approach", so a robot inside
+    d_eq was never asked to retreat (the soak job reached 2.8 cm at 1 ms this way).
+    """
+    lp, robots, plants, params, cfg = _setup(cell, statics=False, period_ms=period_ms)
+    homes = [p.q.copy() for p in plants]
+    goals = [_goal(cell, r, "wheel", 0.10, homes[i]) for i, r in enumerate(robots)]
+    for i in range(2):  # both 58.5 % of the way to the shared station: 2.8 cm apart
+        plants[i].q[:] = homes[i] + 0.585 * (goals[i] - homes[i])
+        lp.resync(i, plants[i].q)
+    d0 = _robot_distance(robots, [p.q for p in plants])
+    assert d0 < cfg.d_eq - cfg.mu
+    dist = []
+    _run(lp, plants, params, cfg, int(round(0.5 / cfg.period_s)),
+         lambda k, t, out: dist.append(_robot_distance(robots, [p.q for p in plants])))  # fmt: skip
+    assert dist[-1] >= cfg.d_eq - cfg.mu, f"still {dist[-1]:.4f} m apart after 0.5 s (start {d0:.4f} m)"
+    assert min(dist) >= d0 - 1e-4, "retreating, never closer"
+    assert lp.counters()["qp_fallbacks"] == 0
+    for i, r in enumerate(robots):
+        assert np.all(np.abs(lp.dq[i]) <= r.dq_max + 1e-9)
+
+
+def test_relaxation_keeps_the_qp_feasible_and_decelerates_along_the_row(cell):
+    """Rows that full braking violates are lowered only to what one period can give.
+
+    Every relaxed row set admits one common command (the QP never falls back), and a single
+    violated row asks for at least ``escape_decel_mps2`` of deceleration along it when the
+    acceleration limits allow it, even where joint-wise braking would hardly slow it down.
+    """
+    from multiflex_core.local_planner import _relax_rows
+    from multiflex_core.local_qp import LocalQP, QPStatus
+
+    r = cell.build_robots()[0]
+    cfg = LocalPlannerConfig.from_mapping({**dict(cell.local_planner), "period_ms": 1.0})
+    T = cfg.period_s
+    qp = LocalQP(cfg.qp_config(), r.q_min, r.q_max, r.dq_max, r.ddq_max)
+    rng = np.random.default_rng(3)
+    work = np.zeros((4, 6))
+    out = np.zeros(6)
+    mid = 0.5 * (r.q_min + r.q_max)
+    span = 0.5 * (r.q_max - r.q_min)
+    for _ in range(300):
+        n = int(rng.integers(1, 8))
+        q = mid + rng.uniform(-0.9, 0.9, 6) * span
+        dq = rng.uniform(-0.6, 0.6, 6) * r.dq_max
+        G = np.zeros((cfg.max_rows, 6))
+        G[:n] = rng.normal(size=(n, 6)) * 0.3
+        h = np.zeros(cfg.max_rows)
+        h[:n] = G[:n] @ dq + rng.uniform(-1.0, 0.2, n)  # most rows violated by braking
+        _relax_rows(n, G, h, q, dq, r.q_min, r.q_max, r.dq_max, r.ddq_max, T, 1e-6,
+                    cfg.escape_decel_mps2, work)  # fmt: skip
+        st = qp.solve(q, dq, q, np.zeros(6), G, h, n, out)
+        assert st >= 0, f"relaxed rows infeasible: {QPStatus(st).name}"
+    # one row whose joints brake against each other: joint-wise braking keeps G·q̇ unchanged
+    q = mid.copy()
+    dq = np.array([1.0, -1.0, 0.0, 0.0, 0.0, 0.0])
+    G = np.zeros((cfg.max_rows, 6))
+    G[0, :2] = [0.3, 0.3 * r.ddq_max[0] / r.ddq_max[1]]  # braking j0 and j1 cancels along G
+    h = np.full(cfg.max_rows, 0.0)
+    h[0] = -1.0  # the barrier asks for a fast retreat
+    _relax_rows(1, G, h, q, dq, r.q_min, r.q_max, r.dq_max, r.ddq_max, T, 1e-6, cfg.escape_decel_mps2, work)
+    g_v = float(G[0] @ dq)
+    assert h[0] <= g_v - cfg.escape_decel_mps2 * T + 1e-9, "the row must decelerate, not just brake joint-wise"
+    st = qp.solve(q, dq, q, np.zeros(6), G, h, 1, out)
+    assert st >= 0
+    assert float(G[0] @ out) <= h[0] + 1e-9
+
+
+def test_warm_up_runs_the_row_kernels_and_changes_nothing(cell):
+    """``warm_up`` (the RT process calls it before its first deadline) must leave the planner
+    exactly as it was: a run after it equals a run without it, bit for bit."""
+    runs = []
+    for warm in (False, True):
+        lp, robots, plants, params, cfg = _setup(cell)
+        if warm:
+            before = lp.counters()
+            lp.warm_up()
+            assert lp.counters() == before
+        goals = [_goal(cell, r, "wheel", 0.10, plants[i].q) for i, r in enumerate(robots)]
+        for i in range(2):
+            lp.set_plan(i, i + 1, np.vstack([plants[i].q, goals[i]]), reactive=True)
+        trace: list[np.ndarray] = []
+        _run(lp, plants, params, cfg, 400, lambda k, t, out, tr=trace: tr.append(out.q_cmd.copy()))
+        runs.append((np.array(trace), lp.counters(), lp.q.copy()))
+    (a, ca, qa), (b, cb, qb) = runs
+    assert np.array_equal(a, b) and ca == cb and np.array_equal(qa, qb)
+    assert ca["relaxed_rows"] > 0  # the rows (and their kernels) were in use
