@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import signal
 import sys
 import threading
@@ -109,6 +110,14 @@ def build_parser() -> argparse.ArgumentParser:
         help="SCHED_FIFO priority of the loop (below the RT loop's); warns if not permitted",
     )
     p.add_argument(
+        "--cpus",
+        default="auto",
+        help="CPUs the emulator runs on: a comma list (e.g. 0), 'all' (no change), or 'auto' "
+        "(default): every CPU but the last, which the RT local planner takes for its loop by "
+        "default — a SCHED_FIFO emulator on the loop's CPU saturates it with real-time threads "
+        "and the kernel's RT throttling stops both for tens of ms",
+    )
+    p.add_argument(
         "--spin-us",
         type=float,
         default=100.0,
@@ -131,6 +140,35 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--log-level", default="INFO")
     return p
+
+
+def apply_cpus(spec: str) -> list[int] | None:
+    """Restrict this thread (and the threads it starts later) to the CPUs of ``spec``
+    (``--cpus``); returns them, or None when unchanged. Call before starting the loop.
+
+    Raises:
+        ConfigError: a malformed list, or CPUs this process may not use.
+    """
+    if not hasattr(os, "sched_setaffinity"):  # pragma: no cover - not Linux
+        return None
+    allowed = sorted(os.sched_getaffinity(0))
+    spec = spec.strip().lower()
+    if spec == "all":
+        return None
+    if spec == "auto":
+        if len(allowed) < 2:
+            return None
+        cpus = allowed[:-1]
+    else:
+        try:
+            cpus = sorted({int(x) for x in spec.split(",") if x.strip()})
+        except ValueError:
+            raise ConfigError("--cpus", f"not a CPU list: {spec!r} (e.g. 0 or 0,1)") from None
+        bad = [c for c in cpus if c not in allowed]
+        if not cpus or bad:
+            raise ConfigError("--cpus", f"CPUs {bad or spec} not available (allowed {allowed})")
+    os.sched_setaffinity(0, cpus)
+    return cpus
 
 
 def make_emulator(args: argparse.Namespace) -> ControllerEmulator:
@@ -202,10 +240,13 @@ def main(argv: list[str] | None = None) -> int:
         level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s"
     )
     try:
+        cpus = apply_cpus(args.cpus)
         emu = make_emulator(args)
     except (ConfigError, OSError) as exc:
         log.error("cannot start the controller emulator: %s", exc)
         return 2
+    if cpus is not None:
+        log.info("controller %s runs on CPUs %s", args.robot or "-", cpus)
 
     stop = threading.Event()
 

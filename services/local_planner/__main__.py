@@ -111,7 +111,8 @@ def build_parser() -> argparse.ArgumentParser:
         type=int,
         help="SCHED_FIFO priority of the asyncio (publishing) thread, below --rt-priority: "
         "the loop needs the GIL after every sleep and syscall, and a GIL holder preempted "
-        "on the shared CPU stalls it for milliseconds; its bursts are short (~0.2 ms per 10 ms) "
+        "on the shared CPU stalls it for milliseconds; its work is cut into units that start only "
+        "while the loop sleeps (ServiceConfig.io_guard_s) "
         "(default: --rt-priority minus 5; 0: off)",
     )
     t.add_argument(

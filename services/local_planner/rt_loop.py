@@ -24,7 +24,9 @@ Hand-over (no locks, no blocking in the loop):
   :class:`~services.bridge.LatestSlot`; a bad plan never reaches the loop.
 * out: a ``collections.deque(maxlen=ring_size)`` of plain tuples (``OUT_STATE`` /
   ``OUT_EVENT`` / ``OUT_LOG``), appended by the loop, drained and published by an
-  asyncio task; a full ring drops the oldest item and counts it.
+  asyncio task; a full ring drops the oldest item and counts it. The consumer is woken
+  through a pipe just before the loop sleeps and told when the loop wakes again
+  (:attr:`RTLoop.io_until`), so that its GIL holds fit into the loop's sleep.
 
 Per robot, the controller state machine (``LinkMode``):
 
@@ -215,8 +217,10 @@ class LatencyHistogram:
     __slots__ = ("counts", "n", "total_ns", "max_ns", "min_ns")
     N_BUCKETS = 672
 
-    def __init__(self) -> None:
-        self.counts = [0] * self.N_BUCKETS
+    def __init__(self, *, array: bool = False) -> None:
+        # a list for the histograms the loop fills (``add`` on a list is cheapest); an int64
+        # array for run totals, which only ever merge windows (no list → array round trip)
+        self.counts: Any = np.zeros(self.N_BUCKETS, np.int64) if array else [0] * self.N_BUCKETS
         self.n = 0
         self.total_ns = 0
         self.max_ns = 0
@@ -260,7 +264,13 @@ class LatencyHistogram:
 
     def merge(self, other: LatencyHistogram) -> None:
         """Add ``other``'s counts into this one (vectorised: a short GIL hold)."""
-        self.counts[:] = (np.asarray(self.counts) + np.asarray(other.counts)).tolist()
+        self._merge_array(np.asarray(other.counts, dtype=np.int64), other)
+
+    def _merge_array(self, a: NDArray[np.int64], other: LatencyHistogram) -> None:
+        if isinstance(self.counts, np.ndarray):
+            self.counts += a
+        else:
+            self.counts[:] = (np.asarray(self.counts, dtype=np.int64) + a).tolist()
         self.n += other.n
         self.total_ns += other.total_ns
         self.max_ns = max(self.max_ns, other.max_ns)
@@ -281,11 +291,27 @@ class LatencyHistogram:
         idx = np.minimum(idx, self.N_BUCKETS - 1)
         return [min(_UPPER_NS[int(i)], self.max_ns) * 1e-9 for i in idx]
 
+    def drain_into(self, total: LatencyHistogram) -> dict[str, float]:
+        """:meth:`summary_us`, then add the counts into ``total`` and :meth:`reset` — with
+        one list → array conversion (~40 µs here instead of ~110 µs for the three calls:
+        the publishing thread holds the GIL for it)."""
+        if self.n == 0:
+            return {"n": 0}
+        a = np.array(self.counts, dtype=np.int64)
+        out = self._summary(np.cumsum(a))
+        total._merge_array(a, self)
+        self.reset()
+        return out
+
     def summary_us(self) -> dict[str, float]:
         """``n``, ``mean``, ``p50``, ``p99``, ``p999``, ``max`` [µs] (only ``n`` when empty)."""
         if self.n == 0:
             return {"n": 0}
-        p50, p99, p999 = self.quantiles_s((0.5, 0.99, 0.999))
+        return self._summary(np.cumsum(np.asarray(self.counts, dtype=np.int64)))
+
+    def _summary(self, cum: NDArray[np.int64]) -> dict[str, float]:
+        idx = np.searchsorted(cum, _SUMMARY_PS * self.n, side="left")
+        p50, p99, p999 = (min(_UPPER_NS[min(i, 671)], self.max_ns) * 1e-9 for i in idx.tolist())
         return {
             "n": self.n,
             "mean": self.total_ns / self.n * 1e-3,
@@ -297,6 +323,7 @@ class LatencyHistogram:
 
 
 _ZEROS = [0] * LatencyHistogram.N_BUCKETS
+_SUMMARY_PS = np.array((0.5, 0.99, 0.999))
 _UPPER_NS = [LatencyHistogram.bucket_upper_ns(i) for i in range(LatencyHistogram.N_BUCKETS)]
 
 STAGES = ("wake_late", "read", "plans", "update", "send", "compute", "kin_dist", "traj", "qp")
@@ -312,8 +339,8 @@ class _Window:
 
     __slots__ = ("hists",)
 
-    def __init__(self) -> None:
-        self.hists = {s: LatencyHistogram() for s in STAGES}
+    def __init__(self, *, array: bool = False) -> None:
+        self.hists = {s: LatencyHistogram(array=array) for s in STAGES}
 
 
 # --------------------------------------------------------------------------- config
@@ -703,7 +730,7 @@ class RTLoop:
         # timing windows: the loop fills _win, the service reads _spare after a swap
         self._win = _Window()
         self._spare = _Window()
-        self._total = _Window()
+        self._total = _Window(array=True)
         self._swap_req = False
         self._swap_ack = 0
         self._lp_counters: dict[str, int] = dict(planner.counters())
@@ -713,6 +740,9 @@ class RTLoop:
         self._notify = False
         self._kick = False
         self.notify_drops = 0
+        self.io_until = 0.0
+        """When the loop next wants the GIL (its next deadline minus the spin tail), written
+        just before each wake-up byte: the consumer's work should end before it."""
         # thread
         self.rt = RTReport()
         self._stop_evt = threading.Event()
@@ -756,6 +786,11 @@ class RTLoop:
         """
         self._notify = True
         return self._notify_r
+
+    def request_kick(self) -> None:
+        """Ask for a wake-up byte at the end of the next cycle even if it has no output
+        (any thread): a consumer that ran out of :attr:`io_until` continues there."""
+        self._kick = True
 
     def close(self) -> None:
         """Close the links (BYE) and the wake-up pipe (after :meth:`stop`; idempotent)."""
@@ -811,16 +846,19 @@ class RTLoop:
         Call after :meth:`window_ready`. If the loop is not running, the live window is
         taken directly.
         """
+        self.begin_take()
+        return {s: self.take_stage(s) for s in STAGES}
+
+    def begin_take(self) -> None:
+        """First step of a piecewise :meth:`take_window` (then :meth:`take_stage` for each
+        of :data:`STAGES`, e.g. one per wake-up so that no single step holds the GIL long)."""
         if not self.alive:
             self._win, self._spare = self._spare, self._win
             self._lp_counters = dict(self.lp.counters())
-        w = self._spare
-        out = {}
-        for s, h in w.hists.items():
-            out[s] = h.summary_us()
-            self._total.hists[s].merge(h)
-            h.reset()
-        return out
+
+    def take_stage(self, stage: str) -> dict[str, float]:
+        """Summary [µs] of one stage of the swapped-out window, merged into the run totals."""
+        return self._spare.hists[stage].drain_into(self._total.hists[stage])
 
     def totals(self) -> dict[str, dict[str, float]]:
         """Summaries [µs] since start, over the windows taken so far."""
@@ -838,7 +876,7 @@ class RTLoop:
             for i, c in enumerate(h.counts):
                 if c:
                     lo = _UPPER_NS[i - 1] if i else 0  # buckets are contiguous
-                    rows.append([lo * 1e-3, _UPPER_NS[i] * 1e-3, c])
+                    rows.append([lo * 1e-3, _UPPER_NS[i] * 1e-3, int(c)])
             out[s] = rows
         return out
 
@@ -1037,6 +1075,7 @@ class RTLoop:
                     self._kick = True
                 if self._kick and self._notify:
                     self._kick = False
+                    self.io_until = t0 + k * T - spin  # the next wake (k: next future deadline)
                     try:
                         os.write(self._notify_w, b"\x01")
                     except OSError:  # pipe full: the consumer is behind; it will drain

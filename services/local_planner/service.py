@@ -19,7 +19,13 @@ Threads:
   ``telemetry/<name>`` every ``telemetry_interval_s``; holds the liveliness token
   ``alive/<name>``; watches the planner's token; owns the shutdown. Optionally it runs
   SCHED_FIFO below the loop (``io_rt_priority``) so that it cannot be preempted by
-  ordinary processes while it holds the GIL.
+  ordinary processes while it holds the GIL. Its work is cut into units (one plan, one
+  ring item, one piece of telemetry — a window's stages are summarised one per unit),
+  started only until ``io_guard_s`` before the loop's next wake-up
+  (:attr:`~.rt_loop.RTLoop.io_until`); what is left waits for the next wake-up, which it
+  asks for. Measured at 1 ms (soak, emulators kept off the loop's CPU): a telemetry
+  message summarised in one step held the GIL ~1 ms once a second — loop wake-ups 1.1–1.8 ms
+  late, ~60 overruns a minute; cut into units: wake p99.9 16 µs, 1 overrun in 63,000.
 
 Key expressions and payloads come from :mod:`multiflex_core.protocol` only.
 
@@ -46,7 +52,7 @@ import math
 import os
 import signal
 import threading
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from contextlib import AbstractAsyncContextManager
 from dataclasses import dataclass
 from typing import Any
@@ -62,6 +68,7 @@ from .rt_loop import (
     OUT_EVENT,
     OUT_LOG,
     OUT_STATE,
+    STAGES,
     LatencyHistogram,
     PlanRejected,
     RTLoop,
@@ -102,6 +109,13 @@ class ServiceConfig:
             sleep and syscall; if the thread holding it is preempted on the shared CPU the
             loop waits for it (a priority inversion no switch interval can bound). Keep it
             below the loop's priority.
+        io_guard_s: a woken I/O step starts a unit of work (one plan, one ring item, one
+            piece of telemetry) only until this long before the loop's next wake-up
+            (:attr:`RTLoop.io_until`); the rest waits for the next wake-up, which it asks
+            for (:meth:`RTLoop.request_kick`). So the step holds the GIL only while the
+            loop sleeps; the guard covers the longest unit (~0.1 ms here) [s].
+        io_max_defer_s: work deferred this long runs anyway, one unit per wake-up (the
+            loop's compute leaves no room before its next wake-up) [s].
     """
 
     cell: str
@@ -114,6 +128,8 @@ class ServiceConfig:
     duration_s: float = 0.0
     gc_interval_s: float = 0.0
     io_rt_priority: int | None = None
+    io_guard_s: float = 100e-6
+    io_max_defer_s: float = 0.02
 
 
 _QUANTILES = ("p50", "p99", "p999", "max")
@@ -174,6 +190,11 @@ class LocalPlannerService:
         self._io_hist = LatencyHistogram()
         self._io_total = LatencyHistogram()
         self._tel_token: int | None = None
+        self._tel_job: Iterator[None] | None = None
+        self._last_step = 0.0
+        self._last_progress = 0.0
+        self.io_deferred = 0
+        """I/O steps that left work for the next wake-up (the loop's next wake was near)."""
         self._next_tel = 0.0
         self._next_log = 0.0
 
@@ -290,11 +311,17 @@ class LocalPlannerService:
         )
         self._telemetry_pub = bridge.publisher(keys.telemetry(cell, self.cfg.name), express=False)
 
-    def _poll_inputs(self) -> None:
-        """Plans from the Zenoh channels → validated → the robots' slots (latest wins)."""
+    def _poll_inputs(self, until: float = math.inf) -> bool:
+        """Plans from the Zenoh channels → validated → the robots' slots (latest wins).
+
+        Returns False when it stopped at ``until`` (clock time) with plans maybe pending.
+        """
         inbox = self.rt.inbox
+        clock = self.rt.clock
         for i, sub in enumerate(self._plan_subs):
             for _ in range(_PLAN_QUEUE):
+                if clock.now() >= until:
+                    return False
                 sample = sub.try_recv()
                 if sample is None:
                     break
@@ -313,6 +340,7 @@ class LocalPlannerService:
                 if sample is None:
                     break
                 self._on_planner_liveliness(sample.kind == zenoh.SampleKind.PUT)
+        return True
 
     def _on_planner_liveliness(self, alive: bool) -> None:
         """Log the planner's presence; a reappearing planner restarts plan numbering."""
@@ -347,6 +375,7 @@ class LocalPlannerService:
                 self.rt.close_links()
                 self._undeclare_inputs()
                 self._drain_once(1_000_000)
+                self._finish_telemetry_job()
                 await self._publish_telemetry()
         except TimeoutError:
             log.error("shutdown exceeded %.1f s", self.cfg.stop_timeout_s)
@@ -367,29 +396,44 @@ class LocalPlannerService:
     # ------------------------------------------------------------------ outbound
 
     def _on_kick(self, fd: int) -> None:
-        """The loop finished a cycle with output and is about to sleep: do the I/O now."""
+        """The loop finished a cycle with output and is about to sleep: do the I/O now,
+        within the loop's sleep (see ``io_guard_s``)."""
         try:
             os.read(fd, 4096)
         except OSError:
             pass
-        self._step()
+        self._step(self.rt.io_until - self.cfg.io_guard_s)
 
-    def _step(self) -> None:
+    def _step(self, until: float = math.inf) -> None:
         """One round of non-RT work: plans in, ring out, telemetry when due (never raises).
 
-        Its duration is recorded (``io_step`` in telemetry): it is how long this thread
-        may hold the GIL while the loop could want it.
+        Units of work start only before ``until`` (clock time); what is left waits for the
+        next wake-up of the loop, which is asked for. Its duration is recorded (``io_step``
+        in telemetry): it is how long this thread may hold the GIL while the loop could
+        want it.
         """
         clock = self.rt.clock
         t = clock.now()
+        self._last_step = t
+        if t >= until and t - self._last_progress >= self.cfg.io_max_defer_s:
+            until = t + self.cfg.io_guard_s  # deferred too long: a little work now anyway
         try:
-            self._poll_inputs()
-            self._drain_once(4096)
-            self._telemetry_step()
+            done = (
+                self._poll_inputs(until)
+                and self._drain_once(4096, until) >= 0
+                and self._telemetry_step(until)
+            )
         except Exception as exc:  # pragma: no cover - keep serving
             self.publish_errors += 1
             log.warning("I/O step failed: %r", exc)
-        self._io_hist.add(clock.now() - t)
+            done = True
+        end = clock.now()
+        if done:
+            self._last_progress = end
+        else:
+            self.io_deferred += 1
+            self.rt.request_kick()
+        self._io_hist.add(end - t)
 
     async def _fallback_forever(self) -> None:
         """Run the I/O step at least every ``drain_interval_s`` (if the loop is quiet) and
@@ -403,38 +447,71 @@ class LocalPlannerService:
                 assert self._stop is not None
                 self._stop.set()
                 return
-            self._step()
+            if self.rt.clock.now() - self._last_step >= dt:  # the loop has not woken us
+                self._step()
 
-    def _telemetry_step(self) -> None:
-        """Telemetry without waiting: ask for a window swap when due, publish it once the
-        loop swapped (the loop wakes us right after the swap)."""
-        now = float(self.rt.clock.now())
-        if self._tel_token is None:
-            if now >= self._next_tel:
-                self._next_tel = max(self._next_tel + self.cfg.telemetry_interval_s, now)
-                self._tel_token = self.rt.request_window()
-            return
-        if not self.rt.window_ready(self._tel_token):
-            return
-        self._tel_token = None
-        window = self.rt.take_window()
-        window["io_step"] = self._io_hist.summary_us()
-        self._io_total.merge(self._io_hist)
-        self._io_hist.reset()
+    def _telemetry_step(self, until: float = math.inf) -> bool:
+        """Telemetry without waiting: ask for a window swap when due; once the loop swapped
+        (it wakes us right after), summarise and publish it in pieces (one stage per unit,
+        units only before ``until``). Returns False when pieces are left."""
+        clock = self.rt.clock
+        if self._tel_job is None:
+            now = float(clock.now())
+            if self._tel_token is None:
+                if now >= self._next_tel:
+                    self._next_tel = max(self._next_tel + self.cfg.telemetry_interval_s, now)
+                    self._tel_token = self.rt.request_window()
+                return True
+            if not self.rt.window_ready(self._tel_token):
+                return True
+            self._tel_token = None
+            self._tel_job = self._telemetry_job(now)
+        job = self._tel_job
+        while clock.now() < until:
+            try:
+                next(job)
+            except StopIteration:
+                self._tel_job = None
+                return True
+        return False
+
+    def _telemetry_job(self, now: float) -> Iterator[None]:
+        """The pieces of one telemetry message (each a short GIL hold)."""
+        rt = self.rt
+        rt.begin_take()
+        window: dict[str, dict[str, float]] = {}
+        for stage in STAGES:
+            window[stage] = rt.take_stage(stage)
+            yield
+        window["io_step"] = self._io_hist.drain_into(self._io_total)
         tel = self._build_telemetry(window)
         if tel is None:
             return
+        yield
         self._put(self._telemetry_pub, tel.encode(), "telemetry")
         if self.cfg.log_interval_s > 0 and now >= self._next_log:
+            yield
             self._next_log = now + self.cfg.log_interval_s
             self._log_line(tel)
 
-    def _drain_once(self, max_items: int) -> int:
-        """Publish up to ``max_items`` ring items."""
+    def _finish_telemetry_job(self) -> None:
+        """Run a telemetry message still in pieces to its end (shutdown)."""
+        job, self._tel_job = self._tel_job, None
+        if job is not None:
+            for _ in job:
+                pass
+
+    def _drain_once(self, max_items: int, until: float = math.inf) -> int:
+        """Publish up to ``max_items`` ring items, starting each only before ``until``
+        (clock time). Returns the number published, −1 if it stopped at ``until`` with
+        items left."""
         names = self.names
         n = 0
         ring = self.rt.ring
+        clock = self.rt.clock
         while n < max_items:
+            if ring and clock.now() >= until:
+                return -1
             try:
                 item = ring.popleft()
             except IndexError:
@@ -520,6 +597,7 @@ class LocalPlannerService:
             published_event=self.published["event"],
             publish_errors=self.publish_errors,
             plans_undecodable=self.rt.inbox.counters.undecodable,
+            io_deferred=self.io_deferred,
         )
         return c
 

@@ -270,13 +270,16 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point; returns the exit status (0 clean stop, 1 loop died, 2 bad config)."""
-    from controller_emu.__main__ import make_emulator
+    from controller_emu.__main__ import apply_cpus, make_emulator
 
     args = build_parser().parse_args(argv)
     logging.basicConfig(
         level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s"
     )
     try:
+        cpus = apply_cpus(args.cpus)
+        if cpus is not None:
+            log.info("controller %s runs on CPUs %s", args.robot or "-", cpus)
         emu = make_emulator(args)
         injection = FaultInjection(
             loss_p=args.loss, dup_p=args.dup, delay_p=args.delay_prob,

@@ -618,3 +618,43 @@ def test_cli_bad_configuration_exits_2() -> None:
         timeout=30,
     )
     assert r.returncode == 2 and "127.0.0.1" in r.stderr
+
+
+def test_cpus_flag_keeps_the_emulator_off_the_loops_cpu() -> None:
+    """``--cpus auto``: every CPU but the last (the RT loop's default); lists are checked."""
+    import os
+    import threading
+
+    from controller_emu.__main__ import apply_cpus
+    from multiflex_core.errors import ConfigError
+
+    allowed = sorted(os.sched_getaffinity(0))
+    got: dict[str, object] = {}
+
+    def probe() -> None:  # affinity is per thread: try it in a thread of its own
+        try:
+            got["auto"] = apply_cpus("auto")
+            got["after"] = sorted(os.sched_getaffinity(0))
+            got["all"] = apply_cpus("all")
+            got["list"] = apply_cpus(str(allowed[0]))
+            for bad in ("x,1", "999999", ""):
+                try:
+                    apply_cpus(bad)
+                    got[bad] = "accepted"
+                except ConfigError as exc:
+                    got[bad] = str(exc)
+        except Exception as exc:  # pragma: no cover - reported below
+            got["error"] = exc
+
+    t = threading.Thread(target=probe)
+    t.start()
+    t.join(5.0)
+    assert "error" not in got, got.get("error")
+    if len(allowed) >= 2:
+        assert got["auto"] == allowed[:-1] and got["after"] == allowed[:-1]
+    else:
+        assert got["auto"] is None
+    assert got["all"] is None and got["list"] == [allowed[0]]
+    for bad in ("x,1", "999999", ""):
+        assert "--cpus" in str(got[bad]), got[bad]
+    assert sorted(os.sched_getaffinity(0)) == allowed  # the test's own thread is untouched

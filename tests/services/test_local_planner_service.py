@@ -305,7 +305,7 @@ def test_plan_followed_goal_reached_and_subtask_done_once(cell: CellConfig) -> N
             rows = bins[stage]
             assert sum(c for _, _, c in rows) == r.loop.totals()[stage]["n"] > 0
             assert all(lo < hi for lo, hi, _ in rows)
-            assert all(a[1] <= b[0] for a, b in zip(rows, rows[1:]))  # ascending, disjoint
+            assert all(a[1] <= b[0] for a, b in zip(rows[:-1], rows[1:], strict=True))  # ascending
             assert rows[-1][1] >= r.loop.totals()[stage]["max"]
 
 
