@@ -27,6 +27,8 @@ def test_default_manifest_starts_the_stack_without_a_recorder():
     assert names == ["roadmap", "emu_r1", "emu_r2", "monitor", "local_planner", "planner"]
     emu = next(p for p in m.processes if p.name == "emu_r1")
     assert "--watchdog-periods" in emu.argv and "--rt-priority" in emu.argv
+    # the emulators keep off the RT loop's CPU (manifest var emu_cpus, default auto)
+    assert emu.argv[emu.argv.index("--cpus") + 1] == "auto"
 
 
 def test_record_var_adds_the_recorder_before_the_planners():
