@@ -10,7 +10,11 @@ process over time (see :mod:`services.soak`). Writes ``report.json`` and PNG plo
 (``jitter.png``, ``lateness.png``, ``rss.png``) into ``--out``.
 
 ``--json`` prints one JSON object of the key figures on stdout (progress goes to
-stderr). Exit status: 0 the run completed and its functional invariants hold (0
+stderr): wake lateness and compute percentiles, overruns, the local planner's stage p99s
+timed inside the RT thread (``kin_dist_p99_us``, ``traj_p99_us``, ``qp_p99_us``,
+``io_p99_us``), setpoint inter-arrival at the controllers, ``gaps_over_3T`` (setpoints
+that a strict 3-period watchdog would have tripped on), watchdog trips, sequence gaps,
+jobs, plan latency, RSS growth, clearance (:data:`services.soak.report.ONE_LINE_KEYS`). Exit status: 0 the run completed and its functional invariants hold (0
 watchdog trips, 0 lost / late / rejected setpoints, 0 clearance violations, every job
 succeeded, no restart, RSS growth ≤ ``--rss-limit-mb``); 1 an invariant failed; 2 bad
 arguments; 3 the stack did not start; 130 interrupted.
