@@ -40,7 +40,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--out", type=Path, default=None, help="output directory (default .multiflex/soak-<time>)"
     )
-    parser.add_argument("--json", action="store_true", help="print one JSON object of the figures")
+    parser.add_argument(
+        "--json",
+        action="store_true",
+        help="print one JSON object of the figures: wake_*_us, overruns, compute_*_us, the "
+        "stage p99s timed in the RT thread (kin_dist, traj, qp, io), setpoint inter-arrival, "
+        "gaps_over_3T (what a 3-period watchdog would trip on), watchdog_trips, seq_gaps, "
+        "jobs_completed, rss_growth_mb, clearance_violations, ...",
+    )
     parser.add_argument(
         "--job", type=Path, default=None, help="job TOML to repeat (default: the soak job)"
     )
