@@ -1174,6 +1174,15 @@ class RTLoop:
                     self._stopped(i, now, Detail.SETPOINT_REJECTED, int(status), new)
             return
         if mode == LinkMode.CONNECTING:
+            if (
+                st is None
+                and self._rest_wait[i]
+                and now - self._last_state_t[i] > cfg.state_timeout_s
+            ):
+                # went silent while we waited for rest: a new session from scratch
+                self._rest_wait[i] = False
+                link.forget_session()
+                self._next_hello[i] = now
             if link.session != 0 and (st is not None or self._rest_wait[i]):
                 st = st if st is not None else link.state
                 if st is None:
@@ -1196,20 +1205,12 @@ class RTLoop:
                     self._rest_wait[i] = False
                     self._stopped(i, now, Detail.CONTROLLER_STOPPED, int(st.status), int(st.faults))
                     return
-                if not self._sync_reported[i] and now - self._t_connect[i] > cfg.sync_timeout_s:
-                    self._sync_reported[i] = True
-                    self._fault_reported[i] = True
-                    self.controller_faults += 1
-                    self._event(i, EventKind.FAULT, now, Detail.SYNC_TIMEOUT, cfg.sync_timeout_s, 0)
+                self._check_sync_timeout(i, now)
                 return
             if now >= self._next_hello[i]:
                 link.send_hello()
                 self._next_hello[i] = now + cfg.hello_retry_s
-            if not self._sync_reported[i] and now - self._t_connect[i] > cfg.sync_timeout_s:
-                self._sync_reported[i] = True
-                self._fault_reported[i] = True
-                self.controller_faults += 1
-                self._event(i, EventKind.FAULT, now, Detail.SYNC_TIMEOUT, cfg.sync_timeout_s, 0)
+            self._check_sync_timeout(i, now)
             return
         # STOPPED
         if st is None:
@@ -1228,6 +1229,14 @@ class RTLoop:
                 link.send_reset()
                 self._next_reset[i] = now + cfg.auto_reset_interval_s
                 self._push((OUT_LOG, i, Detail.RESET_SENT, 0, 0))
+
+    def _check_sync_timeout(self, i: int, now: float) -> None:
+        """One FAULT event when robot i's controller has not synced within sync_timeout_s."""
+        if not self._sync_reported[i] and now - self._t_connect[i] > self.cfg.sync_timeout_s:
+            self._sync_reported[i] = True
+            self._fault_reported[i] = True
+            self.controller_faults += 1
+            self._event(i, EventKind.FAULT, now, Detail.SYNC_TIMEOUT, self.cfg.sync_timeout_s, 0)
 
     # ---- per-robot transitions (rare: may allocate)
 

@@ -517,6 +517,83 @@ def test_lost_controller_is_reconnected_in_a_new_session(cell: CellConfig) -> No
         assert r.emus[0].counters.rejected_limit == 0
 
 
+class ScriptedLink:
+    """A controller link without a controller: HELLO opens a session at once, and ``poll``
+    returns a fresh STATE with the scripted velocity unless ``silent``."""
+
+    def __init__(self, port: int, q0: np.ndarray) -> None:
+        self.port = port
+        self.session = 0
+        self.welcome: dg.Welcome | None = None
+        self.state: dg.State | None = None
+        self.q = tuple(float(x) for x in q0)
+        self.dq = (0.0,) * 6
+        self.silent = False
+        self.hellos = 0
+        self.forgets = 0
+        self.setpoints = 0
+        self._seq = 0
+        self._next_session = 100
+
+    def send_hello(self) -> int:
+        self.hellos += 1
+        self._next_session += 1
+        self.session = self._next_session
+        return self.hellos
+
+    def forget_session(self) -> None:
+        self.forgets += 1
+        self.session = 0
+        self.state = None
+
+    def poll(self, max_datagrams: int = 64) -> dg.State | None:
+        if self.silent or self.session == 0:
+            return None
+        self._seq += 1
+        self.state = dg.State(
+            self.session, self._seq, 0, 0, 0.0, self.q, self.dq, ControllerStatus.OK,
+            dg.Fault.NONE, dg.ControllerCounters._make([0] * len(dg.ControllerCounters._fields)),
+        )  # fmt: skip
+        return self.state
+
+    def send_setpoint(self, q: np.ndarray, t: float) -> bool:
+        self.setpoints += 1
+        return True
+
+    def send_reset(self) -> bool:
+        return True
+
+    def close(self) -> None:
+        pass
+
+
+def test_controller_silent_while_waiting_for_rest_gets_a_new_session(cell: CellConfig) -> None:
+    """A controller that answers while its robot still moves, then goes silent: the loop must
+    not wait on that session for ever — it starts a new one and syncs once the robot rests."""
+    q0 = np.array([r.home_q() for r in cell.robots])
+    links = [ScriptedLink(1, q0[0]), ScriptedLink(2, q0[1])]
+    links[0].dq = (0.5, 0, 0, 0, 0, 0)  # r1 still moving when its controller answers
+    rt = RTLoopConfig(period_s=T, state_timeout_s=0.05)
+    loop = _make_loop(cell, links, rt)  # type: ignore[arg-type]
+    loop.start()
+    try:
+        r = Rig(cell, loop, [], [])  # type: ignore[arg-type]
+        r.wait_for(lambda: loop.mode[1] == LinkMode.ACTIVE, 3.0, "r2 synced")
+        r.wait_for(lambda: loop.counters()["sync_rest_waits"] == 1, 3.0, "r1 waits for rest")
+        assert loop.mode[0] == LinkMode.CONNECTING and links[0].setpoints == 0
+        hellos = links[0].hellos
+        links[0].silent = True
+        r.wait_for(lambda: links[0].forgets >= 1, 2.0, "silent session given up")
+        r.wait_for(lambda: links[0].hellos > hellos, 2.0, "a new HELLO")
+        links[0].dq = (0.0,) * 6
+        links[0].silent = False
+        r.wait_for(lambda: loop.mode[0] == LinkMode.ACTIVE, 3.0, "r1 synced at rest")
+        time.sleep(0.05)
+        assert links[0].setpoints > 0
+    finally:
+        loop.stop()
+
+
 def test_overruns_are_counted_never_absorbed(cell: CellConfig) -> None:
     slow = {50, 100}
 
