@@ -18,20 +18,18 @@ loads in the supervisor's own manifest loader.
 Printed, never asserted: the RT loop's wake-lateness and compute percentiles, overruns,
 the controllers' setpoint inter-arrival and jitter percentiles, plan latency.
 
-Watchdog: 1 s (250 periods at 4 ms) instead of the controllers' default 3 periods. This
-VM has two cores that other test suites share, including their own RT stacks (a second
-SCHED_FIFO 80 loop on the same core): with 3 periods (12 ms) the soak measured 2–22
-watchdog trips in 30–40 s, from stalls of the loop and of the emulators of 0.1–0.2 s
-(inter-arrival max 202 ms), with no setpoint lost. The invariant checked here is that
-the stream is never *interrupted* (a dead or hung sender trips a 1 s watchdog too); the
+Watchdog: 0.25 s (62 periods at 4 ms) instead of the controllers' default 3 periods. In
+session 1 this VM's two cores were shared with other suites' RT stacks and the soak saw
+host stalls of 0.1–0.2 s; with the emulators kept off the loop's CPU (``--cpus auto``) a
+10-minute soak at 4 ms had no setpoint gap over 3 periods (max inter-arrival 9.8 ms), but
+a shared CI machine gives no such promise. The invariant checked here is that the stream
+is never *interrupted* for a quarter second (a dead or hung sender trips it); the
 3-period watchdog itself is checked by ``tests/integration/test_faults.py`` (kill -9 of
-the RT process: every controller in protective stop within 3 periods). Jitter figures are
-printed for the record. The local planner's controller-state timeout is raised to the
-same 1 s: with its 100 ms default a loop stall of ≥ 100 ms (seen once in a 150-s soak
-here) makes it declare the controller lost and resync at once from the measured state,
-and the controller then rejects the next setpoint (its acceleration check compares with
-the last setpoint's velocity from before the stall, not with the robot that has stopped
-meanwhile) — a known defect, reported, not what this soak measures.
+the RT process: every controller in protective stop within 3 periods), and the figure a
+3-period watchdog would have tripped on is printed (``gaps_over_3T``). The local
+planner's controller-state timeout is set to the same 0.25 s. (The rejected setpoint
+after a controller-lost reconnect that session 1 found is fixed: the loop reconnects in a
+new session and takes over only at rest — ``tests/services/test_local_planner_service.py``.)
 """
 
 from __future__ import annotations
@@ -50,7 +48,7 @@ REPO = Path(__file__).resolve().parents[2]
 CELL = REPO / "deploy" / "cells" / "deburr.toml"
 PERIOD_MS = 4.0
 DURATION_S = 60.0
-WATCHDOG_S = 1.0
+WATCHDOG_S = 0.25
 RSS_LIMIT_MB = 25.0
 
 
