@@ -774,12 +774,18 @@ def test_service_over_zenoh_plans_events_state_telemetry(cell: CellConfig) -> No
         ):
             assert k in tel.counters, k
         assert tel.counters["cycles"] > 0 and tel.counters["plans_rejected_inbox"] == 1
+        assert last.plan_seq == 1
+        # the measured pose settles at the goal (the servo lags the setpoints, more when the
+        # in-process emulators are starved on a loaded machine: measured once in CI, 0.059 rad
+        # past the goal right after SUBTASK_DONE, the plant still braking)
         wait(
-            lambda: [s for s in got["state"] if s.robot == "r1"][-1].progress == 1.0,
-            2.0,
-            "progress",
+            lambda: (
+                (st := [s for s in got["state"] if s.robot == "r1"][-1]).progress == 1.0
+                and np.max(np.abs(st.q - goal)) < 0.01
+            ),
+            3.0,
+            "measured pose at the goal",
         )
-        assert np.max(np.abs(last.q - goal)) < 0.05
     finally:
         svc.request_stop()
         th.join(10.0)
