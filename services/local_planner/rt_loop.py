@@ -287,8 +287,11 @@ class LatencyHistogram:
         if self.n == 0:
             return [math.nan] * len(ps)
         cum = np.cumsum(np.asarray(self.counts, dtype=np.int64))
-        idx = np.searchsorted(cum, np.asarray(ps, dtype=float) * self.n, side="left")
-        idx = np.minimum(idx, self.N_BUCKETS - 1)
+        return self._quantiles(cum, np.asarray(ps, dtype=float))
+
+    def _quantiles(self, cum: NDArray[np.int64], ps: NDArray[np.float64]) -> list[float]:
+        """Quantiles [s] from the cumulative counts (upper bucket edges, clamped to max)."""
+        idx = np.minimum(np.searchsorted(cum, ps * self.n, side="left"), self.N_BUCKETS - 1)
         return [min(_UPPER_NS[int(i)], self.max_ns) * 1e-9 for i in idx]
 
     def drain_into(self, total: LatencyHistogram) -> dict[str, float]:
@@ -310,8 +313,7 @@ class LatencyHistogram:
         return self._summary(np.cumsum(np.asarray(self.counts, dtype=np.int64)))
 
     def _summary(self, cum: NDArray[np.int64]) -> dict[str, float]:
-        idx = np.searchsorted(cum, _SUMMARY_PS * self.n, side="left")
-        p50, p99, p999 = (min(_UPPER_NS[min(i, 671)], self.max_ns) * 1e-9 for i in idx.tolist())
+        p50, p99, p999 = self._quantiles(cum, _SUMMARY_PS)
         return {
             "n": self.n,
             "mean": self.total_ns / self.n * 1e-3,
@@ -669,7 +671,7 @@ class RTLoop:
             raise ValueError(f"{len(links)} links for {planner.n} robots")
         self.cfg = cfg
         self.lp = planner
-        self._lp_timed = bool(getattr(planner, "timed", False))
+        self._lp_timed = planner.timed
         self.links = list(links)
         self.clock = clock
         self.names = planner.names
@@ -977,11 +979,9 @@ class RTLoop:
         the collision-row kernels, which run only with a pair within d_react, load on the
         first near approach (measured: a 27 ms cycle) — ``LocalPlanner.warm_up`` runs them."""
         lp, inp, out = self.lp, self.inp, self.out
-        warm_up = getattr(lp, "warm_up", None)
-        if warm_up is not None:
-            for i in range(self.n):  # the assumed state until the controllers answer
-                lp.resync(i, inp.q[i])
-            warm_up()
+        for i in range(self.n):  # the assumed state until the controllers answer
+            lp.resync(i, inp.q[i])
+        lp.warm_up()
         w = _Window()
         clock = self.clock
         cycles = max(1, self.cfg.warmup_cycles)

@@ -191,7 +191,7 @@ def build_report(c: dict[str, Any], rss_warmup_s: float = 10.0) -> dict[str, Any
         # more
         "wake_n": wake.get("n"),
         "compute_p999_us": _r(comp.get("p999")),
-        "stage_us": {s: {q: _r(v) for q, v in timing[s].items()} for s in ("read", "plans", "update", "send", "kin_dist", "traj", "qp", "io_step") if s in timing},
+        "stage_us": {s: {q: _r(v) for q, v in t.items()} for s, t in timing.items() if s not in ("wake_late", "compute")},
         "setpoint_interarrival_us": {r: {q: _r(v) for q, v in s.items()} for r, s in inter.items()},
         "setpoint_jitter_us": {r: {q: _r(v) for q, v in s.items()} for r, s in jit.items()},
         "controller_counters": csum,
