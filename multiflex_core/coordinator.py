@@ -40,10 +40,49 @@ all other robots registered as occupied (minus X's own current body, so a robot 
 to another can always back out; the local planner keeps it clear reactively). A path
 found → the goal is reserved and the path dispatched; no path → Wait, retry next cycle.
 
-Deadlock: the wait-for graph (X → Y when X waits because of Y) is built every cycle.
-A cycle in it, or a robot waiting on a robot that has nothing to do, is resolved by
-sending the lowest-priority robot of the cycle that is not inside a bundle (or the idle
-robot) to its parking configuration; its own request stays pending and is retried.
+Deadlock, livelock and the escalation ladder (DESIGN.md "Safety and liveness"). The
+wait-for graph (X → Y when X waits because of Y) is built every cycle. A resolution must
+*change the state*: parking a robot that is already at its park pose is not a resolution
+(:meth:`MotionCoordinator._park` refuses it). Every Wait climbs this ladder, one rung at a
+time, never silently:
+
+0. **wait** — retried every cycle (a brief mutual wait resolves by itself);
+1. **move the blocker** — a wait-for cycle older than ``deadlock_after_cycles``, or a wait
+   on a robot that has nothing to do (older than ``idle_blocker_after_cycles``), moves the
+   blocker (the lowest-priority robot of a cycle that is not inside a bundle; the idle
+   robot) to its park pose if it is not there and that pose clears the waiting robot's
+   volume, else to a *clearing pose*: the nearest (weighted joint metric) vertex of the
+   blocker's roadmap whose inflated body voxels do not intersect the waiting robot's goal /
+   swept volume, reached by a planned path (:meth:`MotionCoordinator._clearing_path`). Its
+   own pending request stays pending. A robot is never parked *into* another robot's
+   reservation or pending volume (it stays where it cleared);
+2. **another allowed robot** — a request whose conflict was resolved ``max_resolutions``
+   times and still waits, or that has waited ``wait_timeout_s``, is handed back
+   (``CycleReport.handoffs``): the Cell Planner gives the task back to the Task Planner for
+   another allowed robot if the task has done nothing irreversible yet, else
+3. **fail the task** with the reason (who it waited for, how long, what was tried).
+   RM requests are always planned with the other robots' bodies and reservations as
+   obstacles (the "replan with the other robot as an obstacle" rung); a NO_PATH wait climbs
+   the same ladder.
+
+Ageing (fairness): a waiting robot's effective priority grows by one every ``ageing_s``
+of waiting, so a robot that keeps winning the same shared station cannot starve a
+lower-priority one (rule 2 and the processing order use the effective priority).
+
+Resumption rule. A non-reactive request (NRM, NMA, or the first sub-task of a bundle) was
+resolved from a definite start configuration (its path's first row: the measured pose when
+the Cell Planner released it). Once the robot has been displaced since the request was
+queued — it was held in a Wait (the reactive hold may push it), parked, or moved to a
+clearing pose — the request is only dispatched when the robot's measured configuration is
+within ``resume_tol_rad`` (∞-norm) of that start.
+Otherwise — the robot was parked or moved to a clearing pose after its approach, or was
+pushed by the reactive hold — the coordinator first dispatches a *re-entry* RM (reactive,
+planned on the roadmap like any RM, ``MotionRequest.reentry``) to that start pose and only
+then the original request; the re-entry RM's completion does not advance the task. A
+non-reactive sub-task therefore never runs from a pose it was not written from, and an
+interrupted bundle re-enters through its approach. Inside a running bundle no park ever
+happens (bundles are not pre-empted), so the rule is only checked at a bundle's start and
+for un-bundled non-reactive sub-tasks.
 """
 
 from __future__ import annotations
@@ -108,6 +147,8 @@ class MotionRequest:
             bundle's for a bundle start; the NRM path; the current pose for NMA).
         holding: whether the robot holds a part during / after this sub-task (None: unchanged).
         tag: free text for logs (action name, station).
+        reentry: a re-entry RM the coordinator inserted before a non-reactive request whose
+            start pose the robot is not at (its completion does not advance the task).
     """
 
     robot: str
@@ -124,6 +165,7 @@ class MotionRequest:
     volume_path: NDArray[np.float64] | None = None
     holding: bool | None = None
     tag: str = ""
+    reentry: bool = False
 
 
 @dataclass(frozen=True, slots=True)
@@ -163,6 +205,10 @@ class CycleReport:
     parked: list[str] = field(default_factory=list)
     park_reasons: list[str] = field(default_factory=list)
     failed: list[tuple[str, str, int, str]] = field(default_factory=list)  # robot, task, idx, reason
+    # requests taken off a robot by the escalation ladder (rung 2/3): robot, task, idx, reason
+    handoffs: list[tuple[str, str, int, str]] = field(default_factory=list)
+    # conflict resolutions: (waiting robot, moved robot, what was done)
+    resolutions: list[tuple[str, str, str]] = field(default_factory=list)
 
 
 @dataclass(frozen=True, slots=True)
@@ -179,6 +225,16 @@ class CoordinatorConfig:
             gets that robot parked.
         interlock_zone: (lo (3,), hi (3,)) world box of the shared zone for the interlock
             baseline, or None for Multi-FLEX coordination.
+        cycle_s: virtual time of one cycle when :meth:`MotionCoordinator.cycle` is called
+            without ``t`` [s].
+        max_resolutions: a request whose conflict was resolved this many times and that
+            still waits climbs to rung 2 (hand-off / fail) of the ladder.
+        wait_timeout_s: a single Wait longer than this climbs to rung 2 [s].
+        ageing_s: a waiting robot gains one priority level per this much waiting [s]
+            (fairness; <= 0 disables).
+        resume_tol_rad: a non-reactive request starts only within this of the pose it was
+            resolved from (∞-norm) [rad], else a re-entry RM goes first.
+        clearing_candidates: roadmap vertices checked (nearest first) for a clearing pose.
     """
 
     inflate_m: float = 0.05
@@ -186,6 +242,12 @@ class CoordinatorConfig:
     deadlock_after_cycles: int = 5
     idle_blocker_after_cycles: int = 5
     interlock_zone: tuple[tuple[float, float, float], tuple[float, float, float]] | None = None
+    cycle_s: float = 0.04
+    max_resolutions: int = 3
+    wait_timeout_s: float = 120.0
+    ageing_s: float = 4.0
+    resume_tol_rad: float = 0.02
+    clearing_candidates: int = 40
 
 
 # Signature of the volume rasterizer: (robot model, path (m,6), extra radius) -> flat voxel ids.
@@ -214,6 +276,11 @@ class _Slot:
     park_requested: bool = False
     body: NDArray[np.bool_] | None = None  # inflated current body
     body_plain: NDArray[np.bool_] | None = None  # body with the roadmap query inflation
+    wait_t0: float = 0.0  # when the current Wait began [s]
+    resolutions: int = 0  # conflict resolutions done for the pending request
+    resume_req: MotionRequest | None = None  # the request a re-entry RM leads to
+    move_reason: str = ""  # why the current park / clearing move was sent
+    displaced: bool = False  # held or moved since its pending request was queued
 
 
 class MotionCoordinator:
@@ -262,6 +329,8 @@ class MotionCoordinator:
         if self.cfg.interlock_zone is not None:
             self._zone_mask = self._box_mask(*self.cfg.interlock_zone)
         self._wait_graph_age: dict[tuple[str, ...], int] = {}
+        self._now = 0.0
+        self._yields: list[tuple[str, str]] = []
         # statistics
         self.stats: dict[str, Any] = {
             "cycles": 0,
@@ -270,6 +339,10 @@ class MotionCoordinator:
             "deadlocks": 0,
             "deadlocks_resolved": 0,
             "parks": 0,
+            "clearing_moves": 0,
+            "refused_resolutions": 0,  # a park that would not change the state
+            "escalations": 0,  # requests taken off a robot by the ladder (rung 2/3)
+            "reentries": 0,
             "no_path": 0,
             "plans": 0,
         }
@@ -291,6 +364,9 @@ class MotionCoordinator:
         s.pending = req
         s.pending_volume = None
         s.hold_sent = False
+        s.resume_req = None
+        s.resolutions = 0
+        s.displaced = s.parking
 
     def request_park(self, robot: str) -> None:
         """Send an idle robot to its parking configuration at the next cycle (if still idle)."""
@@ -324,6 +400,15 @@ class MotionCoordinator:
         s.active = None
         if req is None:
             return None
+        if req.reentry:
+            # the re-entry RM is done: the request it leads to is pending again
+            s.reservation = None
+            s.pending = s.resume_req
+            s.pending_volume = None
+            s.resume_req = None
+            s.hold_sent = False
+            s.displaced = False
+            return req
         if req.bundle and not req.bundle_end:
             return req  # keep the bundle reservation
         s.reservation = None
@@ -334,9 +419,13 @@ class MotionCoordinator:
         """Drop everything of a robot (fault): reservations are released."""
         s = self._slots[robot]
         s.pending = s.active = None
+        s.pending_volume = None
+        s.resume_req = None
         s.reservation = None
         s.in_bundle = False
         s.waiting = None
+        s.wait_cycles = 0
+        s.resolutions = 0
         s.parking = False
         if self._zone_owner == robot:
             self._zone_owner = None
@@ -347,6 +436,36 @@ class MotionCoordinator:
 
     def waiting(self, robot: str) -> WaitInfo | None:
         return self._slots[robot].waiting
+
+    def active(self, robot: str) -> MotionRequest | None:
+        """The dispatched, not yet finished request of a robot (None while parking)."""
+        return self._slots[robot].active
+
+    def priority(self, robot: str) -> int:
+        return self._slots[robot].priority
+
+    def effective_priority(self, robot: str) -> float:
+        """Priority plus ageing: one level per ``ageing_s`` of the current Wait."""
+        s = self._slots[robot]
+        if s.waiting is None or self.cfg.ageing_s <= 0.0:
+            return float(s.priority)
+        return float(s.priority) + float(np.floor(max(0.0, self._now - s.wait_t0) / self.cfg.ageing_s))
+
+    def bodies_near(self, robot: str, distance_m: float) -> list[str]:
+        """Other robots whose bodies are within about ``distance_m`` of this robot's body
+        (voxel test on the measured configurations; conservative by a voxel)."""
+        s = self._slots[robot]
+        me = self._volume(s, s.q, 0.5 * distance_m)
+        out = []
+        for o in self._slots.values():
+            if o is s:
+                continue
+            if np.any(me & self._volume(o, o.q, 0.5 * distance_m)):
+                out.append(o.name)
+        return out
+
+    def now(self) -> float:
+        return self._now
 
     # ------------------------------------------------------------------ volumes
     def _mask(self, idx: NDArray[np.int64]) -> NDArray[np.bool_]:
@@ -376,18 +495,30 @@ class MotionCoordinator:
         return self._volume(s, vol_path, half)
 
     # ------------------------------------------------------------------ the cycle
-    def cycle(self) -> CycleReport:
-        """One coordination cycle over all robots (priority order)."""
+    def cycle(self, t: float | None = None) -> CycleReport:
+        """One coordination cycle over all robots (effective-priority order).
+
+        Args:
+            t: the planning time [s] (None: ``cycles · cycle_s``); Wait ages and timeouts
+                are measured in it.
+        """
         rep = CycleReport()
         self.stats["cycles"] += 1
+        self._now = float(t) if t is not None else self.stats["cycles"] * self.cfg.cycle_s
         half = 0.5 * self.cfg.inflate_m
         for s in self._slots.values():
             s.body = self._volume(s, s.q, half)
             s.body_plain = self._volume(s, s.q, 0.5 * self.cfg.body_inflate_m)
         if self._zone_mask is not None:
             self._update_interlock()
+        for y, x in self._yields:
+            self._yield(self._slots[y], self._slots[x], rep)
+        self._yields.clear()
 
-        for name in self._order:
+        order = sorted(
+            self._order, key=lambda n: (-self.effective_priority(n), -self._slots[n].priority, n)
+        )
+        for name in order:
             s = self._slots[name]
             if s.park_requested:
                 s.park_requested = False
@@ -412,6 +543,7 @@ class MotionCoordinator:
         if s.hold_sent:
             return
         s.hold_sent = True
+        s.displaced = True  # a reactive hold may push it off the pose it was resolved from
         rep.commands.append(
             PlanCommand(
                 robot=s.name,
@@ -434,6 +566,7 @@ class MotionCoordinator:
         if s.waiting is None:
             self.stats["waits"] += 1
             s.wait_cycles = 0
+            s.wait_t0 = self._now
         s.waiting = info
         s.wait_cycles += 1
         rep.waits.append(info)
@@ -449,6 +582,24 @@ class MotionCoordinator:
         if req.kind == SubtaskType.IDLE:
             self._dispatch(s, rep, req, s.q[None, :].copy(), keep_reservation=False)
             return
+        if s.displaced and not req.reentry and (not is_reactive(req.kind) or req.bundle_start):
+            q_from = _start_pose(req)
+            if q_from is not None and float(np.max(np.abs(s.q - q_from))) > self.cfg.resume_tol_rad:
+                # resumption rule: re-enter through a reactive RM to the pose it was written from
+                self.stats["reentries"] += 1
+                s.resume_req = req
+                req = MotionRequest(
+                    s.name,
+                    req.task_id,
+                    req.subtask_index,
+                    SubtaskType.RM,
+                    q_goal=q_from.copy(),
+                    speed_scale=1.0,
+                    tag=f"re-enter {req.tag}".strip(),
+                    reentry=True,
+                )
+                s.pending = req
+                s.pending_volume = None
 
         if s.pending_volume is None:
             s.pending_volume = self._request_volume(s, req)
@@ -467,7 +618,8 @@ class MotionCoordinator:
                 reason = reason or WaitReason.RESERVED
                 continue
             if (
-                o.priority > s.priority
+                (self.effective_priority(oname), o.priority)
+                > (self.effective_priority(s.name), s.priority)
                 and o.waiting is not None
                 and o.pending_volume is not None
                 and np.any(vol & o.pending_volume)
@@ -557,6 +709,7 @@ class MotionCoordinator:
         s.pending_volume = None
         s.waiting = None
         s.wait_cycles = 0
+        s.resolutions = 0
         s.hold_sent = False
         if not keep_reservation and not s.in_bundle:
             s.reservation = None
@@ -593,7 +746,7 @@ class MotionCoordinator:
         if not in_zone and not res_in_zone and not o.in_bundle:
             self._zone_owner = None
 
-    # ------------------------------------------------------------------ deadlock
+    # ------------------------------------------------------------------ deadlock / ladder
     def _resolve_deadlocks(self, rep: CycleReport) -> None:
         graph = {
             n: [w for w in s.waiting.waiting_for if w in self._slots] if s.waiting is not None else []
@@ -607,19 +760,24 @@ class MotionCoordinator:
             self._wait_graph_age[key] = age
             if age < self.cfg.deadlock_after_cycles:
                 continue
-            candidates = [self._slots[n] for n in cyc if not self._slots[n].in_bundle]
-            if not candidates:
-                continue
-            victim = min(candidates, key=lambda s: (s.priority, s.name))
             self.stats["deadlocks"] += 1
             rep.deadlocks.append(tuple(cyc))
-            if self._park(victim, rep, reason="deadlock"):
-                self.stats["deadlocks_resolved"] += 1
             self._wait_graph_age.pop(key, None)
+            # the lowest-priority member that is not in a bundle moves out of the way of the
+            # members that wait for it; if it cannot (or that changes nothing), the next one
+            candidates = sorted(
+                (self._slots[n] for n in cyc if not self._slots[n].in_bundle),
+                key=lambda s: (self.effective_priority(s.name), s.priority, s.name),
+            )
+            for victim in candidates:
+                waiters = [self._slots[n] for n in cyc if victim.name in graph[n]]
+                if self._clear_for(victim, waiters, rep, reason="deadlock"):
+                    self.stats["deadlocks_resolved"] += 1
+                    break
         for key in list(self._wait_graph_age):
             if key not in seen_now:
                 del self._wait_graph_age[key]
-        # a robot waiting on a robot with nothing to do: park the idle one
+        # a robot waiting on a robot with nothing to do: move the idle one out of the way
         for s in self._slots.values():
             if s.waiting is None or s.wait_cycles < self.cfg.idle_blocker_after_cycles:
                 continue
@@ -627,37 +785,230 @@ class MotionCoordinator:
                 o = self._slots.get(w)
                 if o is None or o.pending is not None or o.active is not None or o.parking or o.in_bundle:
                     continue
-                if np.allclose(o.q, o.park_q, atol=1e-3):
-                    continue
-                self._park(o, rep, reason="blocking")
+                self._clear_for(o, [s], rep, reason="blocking")
+        # the ladder's upper rungs: repeated resolutions or a Wait that lasts too long
+        for s in self._slots.values():
+            if s.waiting is None or s.pending is None or s.in_bundle:
+                continue
+            waited = self._now - s.wait_t0
+            why = ""
+            if s.resolutions >= self.cfg.max_resolutions and s.wait_cycles >= self.cfg.deadlock_after_cycles:
+                why = f"conflict with {', '.join(s.waiting.waiting_for)} persists after {s.resolutions} resolutions"
+            elif self.cfg.wait_timeout_s > 0.0 and waited >= self.cfg.wait_timeout_s:
+                why = f"waited {waited:.1f} s ({s.waiting.reason.value}) for {', '.join(s.waiting.waiting_for)}"
+            if why:
+                self._escalate(s, rep, why)
+
+    def _escalate(self, s: _Slot, rep: CycleReport, why: str) -> None:
+        """Rung 2/3: take the request off the robot (the Cell Planner hands it off or fails it)."""
+        req = s.pending
+        assert req is not None
+        if s.resume_req is not None:
+            req = s.resume_req
+        self.stats["escalations"] += 1
+        rep.handoffs.append((s.name, req.task_id, req.subtask_index, why))
+        s.pending = None
+        s.pending_volume = None
+        s.resume_req = None
+        s.waiting = None
+        s.wait_cycles = 0
+        s.resolutions = 0
+
+    def clearing_pose_exists(self, robot: str, keep: NDArray[np.bool_]) -> bool:
+        """Whether ``robot`` has a roadmap vertex whose body clears ``keep`` (no path check;
+        a planner without a roadmap counts as yes)."""
+        s = self._slots[robot]
+        rm = getattr(s.planner, "roadmap", None)
+        if getattr(rm, "q", None) is None:
+            return True
+        half = 0.5 * self.cfg.inflate_m
+        for i in self._clearing_candidates(s, keep)[: self.cfg.clearing_candidates]:
+            if not np.any(self._volume(s, np.asarray(rm.q[int(i)], dtype=float), half) & keep):
+                return True
+        return False
+
+    def request_yield(self, robot: str, for_robot: str) -> bool:
+        """Standoff resolution: ``robot`` gives way to ``for_robot`` at the next cycle (its RM,
+        if any, goes back to pending; it moves to its park pose or a clearing pose of the other
+        robot's goal). False if it cannot move now (bundle, non-reactive motion, parking)."""
+        s = self._slots[robot]
+        if s.in_bundle or s.parking or (s.active is not None and s.active.kind != SubtaskType.RM):
+            return False
+        self._yields.append((robot, for_robot))
+        return True
+
+    def _clear_for(
+        self,
+        o: _Slot,
+        waiters: Sequence[_Slot],
+        rep: CycleReport,
+        reason: str,
+        keep: NDArray[np.bool_] | None = None,
+    ) -> bool:
+        """Move ``o`` so that it no longer blocks ``waiters`` (rung 1). True if it was sent.
+
+        Its park pose if it is not there and that pose clears every waiter's volume, else the
+        nearest clearing pose of its roadmap. Refused (False) if ``o`` is parking, in a bundle,
+        executing a non-reactive motion, or no such pose / path exists.
+        """
+        if o.parking or o.in_bundle:
+            return False
+        if o.active is not None and o.active.kind != SubtaskType.RM:
+            return False
+        if keep is None:
+            keep = np.zeros(self._n_vox, dtype=bool)
+        for w in waiters:
+            if w.pending_volume is not None:
+                keep |= w.pending_volume
+            elif w.pending is not None:
+                v = self._request_volume(w, w.pending)
+                if v is not None:
+                    keep |= v
+        half = 0.5 * self.cfg.inflate_m
+        names = ", ".join(w.name for w in waiters)
+        if not self._at(o, o.park_q) and not np.any(self._volume(o, o.park_q, half) & keep):
+            if self._park(o, rep, reason=reason):
+                self._note_resolution(o, waiters, rep, f"parked {o.name}")
+                return True
+        path = self._clearing_path(o, keep)
+        if path is None:
+            self.stats["refused_resolutions"] += 1
+            return False
+        self._send_move(o, rep, path, f"{reason}: clear for {names}")
+        self.stats["clearing_moves"] += 1
+        self._note_resolution(o, waiters, rep, f"moved {o.name} to a clearing pose")
+        return True
+
+    def _yield(self, y: _Slot, x: _Slot, rep: CycleReport) -> bool:
+        """``y`` clears the way for ``x`` (standoff): keep clear ``x``'s goal reservation (or
+        its pending goal volume) and its body."""
+        keep = np.zeros(self._n_vox, dtype=bool)
+        if x.reservation is not None:
+            keep |= x.reservation
+        elif x.pending_volume is not None:
+            keep |= x.pending_volume
+        elif x.active is not None and x.active.q_goal is not None:
+            keep |= self._volume(x, x.active.q_goal, 0.5 * self.cfg.inflate_m)
+        assert x.body is not None
+        keep |= x.body
+        return self._clear_for(y, [], rep, reason=f"standoff with {x.name}", keep=keep)
+
+    def _note_resolution(self, o: _Slot, waiters: Sequence[_Slot], rep: CycleReport, what: str) -> None:
+        for w in waiters:
+            w.resolutions += 1
+            rep.resolutions.append((w.name, o.name, what))
+
+    def _at(self, s: _Slot, q: NDArray[np.float64], tol_rad: float = 1e-2) -> bool:
+        return bool(np.max(np.abs(s.q - q)) <= tol_rad)
+
+    def _clearing_path(self, o: _Slot, keep: NDArray[np.bool_]) -> NDArray[np.float64] | None:
+        """A planned path for ``o`` to the nearest roadmap vertex whose inflated body clears
+        ``keep`` (and the other robots' bodies and reservations); None if there is none."""
+        from .roadmap import PlanStatus
+
+        rm = getattr(o.planner, "roadmap", None)
+        Q = getattr(rm, "q", None)
+        if Q is None or len(Q) == 0:
+            return None
+        Q = np.asarray(Q, dtype=float)
+        cand = self._clearing_candidates(o, keep)
+        occ = self._occupied_for(o)
+        others = np.zeros(self._n_vox, dtype=bool)
+        for x in self._slots.values():
+            if x is not o:
+                assert x.body is not None
+                others |= x.body
+                if x.reservation is not None:
+                    others |= x.reservation
+                if x.pending_volume is not None:
+                    others |= x.pending_volume
+        half = 0.5 * self.cfg.inflate_m
+        tried = 0
+        for i in cand:
+            if tried >= self.cfg.clearing_candidates:
+                break
+            qv = Q[int(i)]
+            vol = self._volume(o, qv, half)
+            if np.any(vol & keep) or np.any(vol & others):
+                continue
+            tried += 1
+            res = o.planner.plan(o.q.copy(), qv.copy(), occ)
+            self.stats["plans"] += 1
+            if res.status == PlanStatus.OK:
+                return np.asarray(res.path, dtype=float)
+        return None
+
+    def _clearing_candidates(self, o: _Slot, keep: NDArray[np.bool_]) -> NDArray[np.int64]:
+        """Roadmap vertices of ``o`` whose stored body voxels do not touch ``keep``, nearest
+        (weighted joint metric, from its measured configuration) first."""
+        rm = o.planner.roadmap  # type: ignore[attr-defined]
+        Q = np.asarray(rm.q, dtype=float)
+        ok = np.ones(Q.shape[0], dtype=bool)
+        ptr = getattr(rm, "vox2vert_indptr", None)
+        v2v = getattr(rm, "vox2vert", None)
+        ids = np.flatnonzero(keep)
+        if ptr is not None and v2v is not None and ids.size:
+            lo = np.asarray(ptr)[ids]
+            n = np.asarray(ptr)[ids + 1] - lo
+            tot = int(n.sum())
+            if tot:
+                starts = np.repeat(lo - np.concatenate([[0], np.cumsum(n)[:-1]]), n)
+                ok[np.asarray(v2v)[starts + np.arange(tot)]] = False
+        w = np.asarray(getattr(rm, "weights", np.ones(Q.shape[1])), dtype=float)
+        d = np.linalg.norm((Q - o.q) * w, axis=1)
+        cand = np.flatnonzero(ok)
+        return cand[np.argsort(d[cand], kind="stable")]
 
     def _park(self, s: _Slot, rep: CycleReport, reason: str = "deadlock") -> bool:
         """Send ``s`` to its parking configuration (reactive). Its pending request stays.
 
         ``reason``: ``deadlock`` (a wait-for cycle), ``blocking`` (an idle robot others
         wait for) or ``idle`` (nothing to do: clear the shared workspace).
+
+        Refused (False): ``s`` is already at its park pose (that would change nothing), is
+        parking or in a bundle, runs a non-reactive motion, the park pose lies in another
+        robot's reservation or pending volume (parking *into* someone's goal), or there is no
+        path home now.
         """
         if s.parking or s.in_bundle:
             return False
         if s.active is not None and s.active.kind != SubtaskType.RM:
             return False
+        if self._at(s, s.park_q):
+            self.stats["refused_resolutions"] += 1
+            return False
+        home = self._volume(s, s.park_q, 0.5 * self.cfg.inflate_m)
+        for o in self._slots.values():
+            if o is s:
+                continue
+            if (o.reservation is not None and np.any(home & o.reservation)) or (
+                o.pending_volume is not None and np.any(home & o.pending_volume)
+            ):
+                return False
         occ = self._occupied_for(s)
         res = s.planner.plan(s.q.copy(), s.park_q, occ)
         from .roadmap import PlanStatus
 
         if res.status != PlanStatus.OK:
             return False
+        self._send_move(s, rep, np.asarray(res.path, dtype=float), reason)
+        self.stats["parks"] += 1
+        return True
+
+    def _send_move(self, s: _Slot, rep: CycleReport, path: NDArray[np.float64], reason: str) -> None:
+        """A reactive retreat (park or clearing pose); an RM in progress goes back to pending."""
         if s.active is not None:
-            # an RM in progress is given up: its request goes back to pending
             s.pending = s.active
             s.pending_volume = None
             s.active = None
         s.reservation = None
         s.waiting = None
+        s.wait_cycles = 0
         s.parking = True
+        s.displaced = True
+        s.move_reason = reason
         seq = self._next_seq()
         s.active_seq = seq
-        self.stats["parks"] += 1
         rep.parked.append(s.name)
         rep.park_reasons.append(reason)
         rep.commands.append(
@@ -665,7 +1016,7 @@ class MotionCoordinator:
                 robot=s.name,
                 seq=seq,
                 kind=SubtaskType.RM,
-                path=np.asarray(res.path, dtype=float),
+                path=path,
                 reactive=True,
                 speed_scale=1.0,
                 duration_s=0.0,
@@ -674,7 +1025,15 @@ class MotionCoordinator:
                 park=True,
             )
         )
-        return True
+
+
+def _start_pose(req: MotionRequest) -> NDArray[np.float64] | None:
+    """The configuration a non-reactive request was resolved from (first row of its path)."""
+    p = req.path if req.path is not None else req.volume_path
+    if p is None:
+        return None
+    p = np.atleast_2d(np.asarray(p, dtype=float))
+    return p[0] if p.shape[0] else None
 
 
 def _find_cycles(graph: Mapping[str, Sequence[str]]) -> list[list[str]]:

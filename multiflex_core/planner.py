@@ -21,6 +21,36 @@ Planner, applies grasp / release to the planner-side robot models, and releases 
 next sub-task. A sub-task that cannot be resolved (unreachable) fails its task with the
 reason; its dependents are skipped by the Task Planner, and the robot moves on.
 
+Liveness (DESIGN.md "Safety and liveness"). At the first cycle :meth:`CellPlanner.check_goals`
+resolves every RM goal of every task for every allowed robot and drops the robot from the
+task's allowed set when the goal can never be reached (IK-unreachable, closer than the
+static clearance ``d_eq`` to a static object, inside another robot's fixed base, or inside
+another robot's park body with no clearing pose for it); a task left with no robot fails at
+t = 0 with the reason. It also sets the job's *liveness bound*::
+
+    bound = liveness_factor · (single-robot estimate of the whole job) + last timed event
+            + liveness_slack_s
+
+(the estimate: every sub-task's nominal duration — LSPB for RM / NRM, durations and dwells —
+resolved for the highest-priority allowed robot, each task from its robot's park pose). A
+job still running at ``t > bound`` has every remaining task failed with the reason, so the
+planner is always ``complete`` within the bound. Each Wait has a per-wait timeout and the
+coordinator's escalation ladder (:mod:`multiflex_core.coordinator`); a request the ladder
+takes away is given back to the Task Planner for another allowed robot while its task has
+done nothing irreversible (no part held, nothing but reactive moves done), else the task
+fails with the reason. Every Wait is in ``summary()["wait_log"]`` with whom it waited for,
+since when and how it ended (``dispatched``, ``dispatched after <resolution>``,
+``timed out: …``, ``task failed: …``, ``open at end``).
+
+Standoff monitor. For every robot executing a reactive RM the planner tracks the ∞-norm
+joint distance to the RM goal from the measured ``q`` (:meth:`observe`). No progress of
+``standoff_progress_rad`` for ``standoff_s`` while another robot's body is within
+``standoff_near_m`` is a standoff: the lower-(effective-)priority robot of the pair yields —
+its RM, if any, goes back to pending and it moves to its park pose or a clearing pose of the
+other robot's goal; its RM is then re-planned with the other robot's body and reservation
+as obstacles. After ``max_standoff_retries`` the stuck robot's task fails with a clear
+reason (never an endless hold).
+
 Baselines (``PlannerConfig.mode``): ``"multiflex"``; ``"single"`` — the caller gives one
 robot and every motion runs non-reactively at full speed (an offline-programmed cell);
 ``"interlock"`` — two robots, non-reactive motions, and the shared zone
@@ -61,12 +91,30 @@ class PlannerConfig:
         priority_rule: the Task Planner's rule (``fixed``, ``least_busy``, ``longest_idle``).
         coordinator: Motion Coordinator settings.
         resolver: sub-task resolution settings.
+        liveness_factor: the liveness bound is this × the single-robot estimate (+ events,
+            + slack).
+        liveness_slack_s: added to the liveness bound [s].
+        liveness_bound_s: an explicit bound [s] (None: derived from the job).
+        goal_clearance_m: an RM goal must keep this from static objects [m] (None: the
+            coordinator's ``body_inflate_m``, which the simulation sets to d_eq).
+        standoff_s: no progress for this long near another robot is a standoff [s].
+        standoff_progress_rad: progress = the ∞-norm distance to the goal shrank by this [rad].
+        standoff_near_m: "near another robot" = bodies within this [m].
+        max_standoff_retries: standoff resolutions per sub-task before it fails.
     """
 
     cycle_s: float = 0.04
     idle_park_s: float = 0.5
     mode: str = "multiflex"
     priority_rule: str = PriorityRule.FIXED.value
+    liveness_factor: float = 4.0
+    liveness_slack_s: float = 60.0
+    liveness_bound_s: float | None = None
+    goal_clearance_m: float | None = None
+    standoff_s: float = 3.0
+    standoff_progress_rad: float = 0.02
+    standoff_near_m: float = 0.30
+    max_standoff_retries: int = 2
     coordinator: CoordinatorConfig = field(default_factory=CoordinatorConfig)
     resolver: ResolverConfig = field(default_factory=ResolverConfig)
 
@@ -109,6 +157,12 @@ class _RobotState:
     wait_entry: TimelineEntry | None = None
     park_entry: TimelineEntry | None = None
     park_seq: int = 0
+    wait_log: dict[str, Any] | None = None  # the open Wait's log record
+    # standoff monitor
+    so_key: tuple[str, int, int] | None = None  # (task, sub-task, seq) being watched
+    so_best: float = float("inf")
+    so_t: float = 0.0
+    so_pending: bool = False  # a standoff resolution is in progress for the current sub-task
 
 
 class CellPlanner:
@@ -166,6 +220,18 @@ class CellPlanner:
         self.deadlocks: list[tuple[str, ...]] = []
         self._idle_since: dict[str, float] = {}
         self._park_asked: set[str] = set()
+        self.planners = dict(planners)
+        self.park = {r: np.asarray(park[r], dtype=float).copy() for r in self.robot_names}
+        self._station_pose = station_pose
+        self.wait_log: list[dict[str, Any]] = []
+        self.goal_rejections: list[dict[str, Any]] = []
+        self._checked = False
+        self.liveness_bound_s: float | None = cfg.liveness_bound_s
+        self.single_robot_estimate_s = 0.0
+        self.liveness_exceeded = False
+        self.standoffs = {"detected": 0, "resolved": 0, "unresolved": 0}
+        self._so_retries: dict[tuple[str, str, int], int] = {}
+        self.handoffs: list[dict[str, Any]] = []
 
     # ------------------------------------------------------------------ inputs
     def _note(self, text: str) -> None:
@@ -193,6 +259,14 @@ class CellPlanner:
     def cycle(self, t: float) -> list[PlanCommand]:
         """One planning cycle at time ``t``; returns the commands for the local planner."""
         self._t = t
+        if not self._checked:
+            self.check_goals(t)
+        if (
+            self.liveness_bound_s is not None
+            and t > self.liveness_bound_s
+            and not self.task_planner.is_complete()
+        ):
+            self._fail_remaining(t)
         while self._timed and self._timed[0][1] <= t + 1e-9:
             name, _ = self._timed.pop(0)
             self.fire_event(name, t)
@@ -220,7 +294,9 @@ class CellPlanner:
             st = self._st[r]
             if st.request is None and tp.running(r) is not None:
                 self._release(r, t)
-        rep = self.coordinator.cycle()
+        if self.cfg.mode == "multiflex":
+            self._monitor_standoffs(t)
+        rep = self.coordinator.cycle(t)
         for w in rep.waits:
             st = self._st[w.robot]
             if st.wait_entry is None:
@@ -232,9 +308,31 @@ class CellPlanner:
                     t,
                     detail=f"{w.reason.value}: {', '.join(w.waiting_for)}",
                 )
+                st.wait_log = {
+                    "robot": w.robot,
+                    "task": w.task_id,
+                    "subtask": w.subtask_index,
+                    "reason": w.reason.value,
+                    "waiting_for": list(w.waiting_for),
+                    "start_s": round(t, 4),
+                    "end_s": None,
+                    "ended": "",
+                    "resolutions": [],
+                }
                 self._note(f"{w.robot} waits ({w.reason.value} of {', '.join(w.waiting_for)})")
+            elif st.wait_log is not None:
+                for x in w.waiting_for:
+                    if x not in st.wait_log["waiting_for"]:
+                        st.wait_log["waiting_for"].append(x)
+        for waiter, mover, what in rep.resolutions:
+            wl = self._st[waiter].wait_log
+            if wl is not None:
+                wl["resolutions"].append(f"{what} at {t:.2f} s")
+            self._note(f"{waiter}: conflict resolved: {what}")
         for robot, task, idx, reason in rep.failed:
             self._fail(robot, task, idx, reason, t)
+        for robot, task, idx, why in rep.handoffs:
+            self._handoff(robot, task, idx, why, t)
         if rep.deadlocks:
             self.deadlocks.extend(rep.deadlocks)
             self._note(f"deadlock {rep.deadlocks} -> parked {rep.parked}")
@@ -260,7 +358,9 @@ class CellPlanner:
                         self.timeline.append(st.open_entry)
                         st.open_entry = None
             elif not c.waiting:
-                self._close_wait(c.robot, t)
+                act = self.coordinator.active(c.robot)
+                reentry = act is not None and act.reentry
+                self._close_wait(c.robot, t, "dispatched (re-entry RM first)" if reentry else "dispatched")
                 st.seq = c.seq
                 req = st.request
                 kind = SubtaskType(int(c.kind))
@@ -270,20 +370,29 @@ class CellPlanner:
                     c.subtask_index,
                     kind.label,
                     t,
-                    label=req.tag if req is not None else "",
-                    bundle=req.bundle if req is not None else "",
+                    label=(act.tag if reentry and act is not None else (req.tag if req is not None else "")),
+                    bundle=req.bundle if req is not None and not reentry else "",
+                    detail="re-entry (resumption rule)" if reentry else "",
                 )
             if self.cfg.mode != "multiflex" and c.reactive:
                 c = _replace_reactive(c, False)
             out.append(c)
         return out
 
-    def _close_wait(self, robot: str, t: float) -> None:
+    def _close_wait(self, robot: str, t: float, ended: str = "dispatched") -> None:
         st = self._st[robot]
         if st.wait_entry is not None:
             st.wait_entry.end_s = t
             self.timeline.append(st.wait_entry)
             st.wait_entry = None
+        wl = st.wait_log
+        if wl is not None:
+            wl["end_s"] = round(t, 4)
+            if ended == "dispatched" and wl["resolutions"]:
+                ended = f"dispatched after {wl['resolutions'][-1]}"
+            wl["ended"] = ended
+            self.wait_log.append(wl)
+            st.wait_log = None
 
     def _release(self, robot: str, t: float) -> None:
         """Resolve the robot's current sub-task and queue it at the coordinator."""
@@ -313,10 +422,254 @@ class CellPlanner:
         self.resolver.forget(robot)
         st.request = None
         st.seq = 0
-        self._close_wait(robot, t)
+        if st.so_pending:
+            st.so_pending = False
+            self.standoffs["unresolved"] += 1
+        st.so_key = None
+        if st.open_entry is not None:
+            st.open_entry.end_s = t
+            st.open_entry.detail = f"failed: {reason}"
+            self.timeline.append(st.open_entry)
+            st.open_entry = None
+        self._close_wait(robot, t, ended=f"task failed: {reason}")
         if self.task_planner.state(task_id) is TaskState.RUNNING:
             self.task_planner.fail_task(task_id, reason, t)
         self._check_complete(t)
+
+    # ------------------------------------------------------------------ liveness
+    def check_goals(self, t: float = 0.0) -> list[dict[str, Any]]:
+        """Reject, before anything moves, the goals that can never be reached; set the bound.
+
+        For every task and every robot still allowed to do it, each sub-task is resolved in
+        order from the robot's park pose (a separate resolver: nothing is cached). An RM goal
+        is rejected when it is IK-unreachable, closer than ``goal_clearance_m`` to a static
+        object (or another robot's fixed base), or inside another robot's park body when that
+        robot has no clearing pose. A rejected robot is dropped from the task's allowed set;
+        a task left with none fails now with the reason. Returns the rejections.
+        """
+        from .global_planner import swept_fn
+        from .trajectory import plan_lspb
+
+        self._checked = True
+        tp = self.task_planner
+        res = Resolver(self.models, self._station_pose, self.cfg.resolver)
+        clear_m = (
+            self.cfg.goal_clearance_m
+            if self.cfg.goal_clearance_m is not None
+            else self.cfg.coordinator.body_inflate_m
+        )
+        swept = swept_fn(self.coordinator.grid)
+        half = 0.5 * self.cfg.coordinator.inflate_m
+        park_body = {
+            r: _mask(self.coordinator.grid.n_voxels, swept(self.models[r], self.park[r][None, :], half))
+            for r in self.robot_names
+        }
+        clearable: dict[tuple[str, bytes], bool] = {}
+        estimate = 0.0
+        out: list[dict[str, Any]] = []
+        for task in self.job.tasks:
+            if tp.state(task.id).terminal:
+                continue
+            durations: dict[str, float] = {}
+            for robot in [r for r in self.robot_names if r in tp.allowed(task.id)]:
+                q = self.park[robot].copy()
+                m = self.models[robot]
+                why = ""
+                total = 0.0
+                subs = task.resolved_subtasks(robot)
+                for k, st in enumerate(subs):
+                    label = st.label or st.action or SubtaskType(int(st.type)).label
+                    where = f"task '{task.id}' sub-task {k + 1} ('{label}') on robot '{robot}'"
+                    try:
+                        req = res.resolve(robot, task, k, q)
+                    except ResolveError as exc:
+                        if st.type is SubtaskType.RM:
+                            why = f"{where}: {exc.problem}"
+                            break
+                        continue  # a path resolved from a nominal start; checked when it runs
+                    if req.kind == SubtaskType.RM and req.q_goal is not None:
+                        qg = np.asarray(req.q_goal, dtype=float)
+                        d, obst = self._static_distance(robot, qg)
+                        if d < clear_m:
+                            why = (
+                                f"{where}: the goal is {d:.3f} m from '{obst}' "
+                                f"(an RM goal needs >= {clear_m:.3f} m, d_eq)"
+                            )
+                            break
+                        gvol = _mask(self.coordinator.grid.n_voxels, swept(m, qg[None, :], half))
+                        for o in self.robot_names:
+                            if o == robot or not np.any(gvol & park_body[o]):
+                                continue
+                            key = (o, np.packbits(gvol).tobytes())
+                            if key not in clearable:
+                                clearable[key] = self.coordinator.clearing_pose_exists(o, gvol)
+                            if not clearable[key]:
+                                why = (
+                                    f"{where}: the goal lies inside robot '{o}''s park body "
+                                    f"and '{o}' has no clearing pose for it"
+                                )
+                                break
+                        if why:
+                            break
+                        total += plan_lspb(
+                            np.vstack([q, qg]), m.dq_max, m.ddq_max, speed_scale=req.speed_scale
+                        ).duration
+                        q = qg
+                    elif req.kind == SubtaskType.NRM and req.path is not None:
+                        total += (
+                            plan_lspb(req.path, m.dq_max, m.ddq_max, speed_scale=req.speed_scale).duration
+                            + req.duration_s
+                        )
+                        q = np.asarray(req.path[-1], dtype=float)
+                    else:
+                        total += req.duration_s
+                res.forget(robot)
+                if why:
+                    rec = {"task": task.id, "robot": robot, "reason": why}
+                    out.append(rec)
+                    self.goal_rejections.append(rec)
+                    self._note(f"goal check: {why}")
+                    tp.disallow(task.id, robot, f"no allowed robot can reach its goals: {why}", t)
+                    if tp.state(task.id).terminal:
+                        self.failures.append(
+                            {"robot": robot, "task": task.id, "subtask": -1, "reason": why, "t_s": t}
+                        )
+                        break
+                else:
+                    durations[robot] = total
+            if durations:
+                estimate += durations[next(r for r in self.robot_names if r in durations)]
+        self.single_robot_estimate_s = estimate
+        if self.liveness_bound_s is None:
+            last_event = max((at for _, at in self._timed), default=0.0)
+            self.liveness_bound_s = (
+                self.cfg.liveness_factor * estimate + last_event + self.cfg.liveness_slack_s
+            )
+        self._check_complete(t)
+        return out
+
+    def _static_distance(self, robot: str, q: NDArray[np.float64]) -> tuple[float, str]:
+        """Smallest distance [m] of the robot's moving capsules at ``q`` to a static object of
+        its roadmap (statics and the other robots' bases), and that object's name."""
+        from .geometry import all_pairs_capsule_static
+
+        gp = self.planners.get(robot)
+        obs = getattr(gp, "obstacles", None)
+        m = self.models[robot]
+        if obs is None or not len(obs.names):
+            return float("inf"), ""
+        caps = np.ascontiguousarray(m.capsules(q), dtype=float)
+        sel = np.asarray(m.capsule_active, dtype=bool) & ~np.asarray(m.fixed_capsules, dtype=bool)
+        A = np.ascontiguousarray(caps[sel])
+        ra = np.ascontiguousarray(np.asarray(m.capsule_radius, dtype=float)[sel])
+        n = len(obs.names)
+        d = np.empty((A.shape[0], n))
+        pa = np.empty((A.shape[0], n, 3))
+        pb = np.empty((A.shape[0], n, 3))
+        all_pairs_capsule_static(A, ra, obs, d, pa, pb)
+        j = int(np.argmin(d.min(axis=0)))
+        return float(d.min()), str(obs.names[j])
+
+    def _fail_remaining(self, t: float) -> None:
+        """The liveness bound is exceeded: every task still open fails with the reason."""
+        self.liveness_exceeded = True
+        why = (
+            f"liveness bound {self.liveness_bound_s:.1f} s exceeded (job still running at "
+            f"t = {t:.1f} s; bound = {self.cfg.liveness_factor:g} x single-robot estimate "
+            f"{self.single_robot_estimate_s:.1f} s + events + {self.cfg.liveness_slack_s:g} s)"
+        )
+        tp = self.task_planner
+        for r in self.robot_names:
+            a = tp.running(r)
+            if a is not None:
+                cur = tp.current_subtask(r)
+                self._fail(r, a.task_id, cur.index if cur is not None else -1, why, t)
+        for tid, state in tp.states().items():
+            if not state.terminal:
+                tp.fail_task(tid, why, t)
+        self._check_complete(t)
+
+    def _handoff(self, robot: str, task_id: str, idx: int, why: str, t: float) -> None:
+        """The coordinator's ladder took the request away: another robot, or fail the task."""
+        tp = self.task_planner
+        a = tp.running(robot)
+        if a is None or a.task_id != task_id:
+            return
+        st = self._st[robot]
+        done_kinds = {SubtaskType(int(x.type)) for x in a.subtasks[:idx]}
+        reversible = (
+            not tp.is_pinned(task_id)
+            and not bool(getattr(self.models[robot], "holding", False))
+            and done_kinds <= {SubtaskType.RM, SubtaskType.IDLE}
+            and len(tp.allowed(task_id)) > 1
+        )
+        if not reversible:
+            self._fail(robot, task_id, idx, f"{why}; no other robot can take it over", t)
+            return
+        self.handoffs.append({"robot": robot, "task": task_id, "subtask": idx, "reason": why, "t_s": t})
+        self._note(f"{robot}: task {task_id} given back ({why})")
+        self.coordinator.abort(robot)
+        self.resolver.forget(robot)
+        if st.open_entry is not None:
+            st.open_entry.end_s = t
+            self.timeline.append(st.open_entry)
+            st.open_entry = None
+        st.request = None
+        st.seq = 0
+        st.so_key = None
+        self._close_wait(robot, t, ended=f"timed out: {why}; task given back for another robot")
+        tp.give_back(robot, task_id, why, t)
+        self._check_complete(t)
+
+    def _monitor_standoffs(self, t: float) -> None:
+        """No progress towards an RM goal for ``standoff_s`` near another robot: a standoff."""
+        cfg = self.cfg
+        co = self.coordinator
+        for r in self.robot_names:
+            st = self._st[r]
+            a = co.active(r)
+            if a is None or a.kind != SubtaskType.RM or a.q_goal is None or not st.seq:
+                st.so_key = None
+                continue
+            key = (a.task_id, a.subtask_index, st.seq)
+            d = float(np.max(np.abs(st.q - a.q_goal)))
+            if st.so_key != key:
+                st.so_key, st.so_best, st.so_t = key, d, t
+                continue
+            if d < st.so_best - cfg.standoff_progress_rad:
+                st.so_best, st.so_t = d, t
+                continue
+            if t - st.so_t < cfg.standoff_s or d <= cfg.standoff_progress_rad:
+                continue
+            near = co.bodies_near(r, cfg.standoff_near_m)
+            if not near:
+                continue
+            other = near[0]
+            self.standoffs["detected"] += 1
+            st.so_t, st.so_best = t, d
+            rk = (r, a.task_id, a.subtask_index)
+            n = self._so_retries.get(rk, 0) + 1
+            self._so_retries[rk] = n
+            label = a.tag or "RM"
+            if n > cfg.max_standoff_retries:
+                self._fail(
+                    r,
+                    a.task_id,
+                    a.subtask_index,
+                    f"standoff with '{other}': no progress towards the goal of sub-task "
+                    f"{a.subtask_index + 1} ('{label}') for {cfg.standoff_s:g} s, "
+                    f"{n - 1} resolutions did not help",
+                    t,
+                )
+                continue
+            mine = (co.effective_priority(r), co.priority(r), r)
+            theirs = (co.effective_priority(other), co.priority(other), other)
+            yielder, for_robot = (r, other) if mine < theirs else (other, r)
+            if not co.request_yield(yielder, for_robot):
+                yielder, for_robot = r, other
+                co.request_yield(r, other)
+            st.so_pending = True
+            self._note(f"standoff {r} / {other}: {yielder} yields")
 
     # ------------------------------------------------------------------ feedback
     def on_done(self, robot: str, seq: int, t: float, outcome: str | None = None) -> None:
@@ -341,6 +694,13 @@ class CellPlanner:
             st.open_entry.end_s = t
             self.timeline.append(st.open_entry)
             st.open_entry = None
+        if req.reentry:
+            st.seq = 0  # the sub-task it leads to is pending at the coordinator again
+            return
+        if st.so_pending and req.kind == SubtaskType.RM:
+            st.so_pending = False
+            self.standoffs["resolved"] += 1
+        st.so_key = None
         if req.holding is not None:
             self.models[robot].set_holding(req.holding)
         st.request = None
@@ -386,7 +746,6 @@ class CellPlanner:
         """The job summary fields that come from planning (see :mod:`multiflex_core.sim`)."""
         tp = self.task_planner.summary()
         tl = sorted(self.timeline, key=lambda e: (e.start_s, e.robot))
-        waits = [e for e in tl if e.type == "Wait"]
         per_robot: dict[str, dict[str, Any]] = {}
         for r in self.robot_names:
             mine = [e for e in tl if e.robot == r]
@@ -399,7 +758,32 @@ class CellPlanner:
                     sum(e.end_s - e.start_s for e in mine if e.type in ("RM", "NRM", "Park")), 3
                 ),
             }
+        for r in self.robot_names:
+            work = sum(
+                e.end_s - e.start_s for e in tl if e.robot == r and e.type in ("RM", "NRM", "NMA", "Idle")
+            )
+            per_robot[r]["utilisation"] = round(work / t_span, 4) if (t_span := float(
+                self.t_complete if self.t_complete is not None else t_end
+            )) > 0 else 0.0
+        # the Wait log, open Waits closed at the end
+        log = list(self.wait_log)
+        for r in self.robot_names:
+            wl = self._st[r].wait_log
+            if wl is not None:
+                log.append({**wl, "end_s": round(t_end, 4), "ended": "open at end"})
+        log.sort(key=lambda w: (w["start_s"], w["robot"]))
+        for r in self.robot_names:
+            mine_w = [w for w in log if w["robot"] == r]
+            per_robot[r]["waits"] = len(mine_w)
+            per_robot[r]["wait_s"] = round(sum(w["end_s"] - w["start_s"] for w in mine_w), 3)
         cs = self.coordinator.stats
+        open_tl = [
+            TimelineEntry(w["robot"], w["task"], w["subtask"], "Wait", w["start_s"], t_end,
+                          detail=f"{w['reason']}: {', '.join(w['waiting_for'])} (open at end)")
+            for w in log if w["ended"] == "open at end"
+        ]  # fmt: skip
+        tl = sorted(tl + open_tl, key=lambda e: (e.start_s, e.robot))
+        unresolved = self.standoffs["unresolved"] + sum(1 for st in self._st.values() if st.so_pending)
         return {
             "completed_tasks": int(tp.done),
             "total_tasks": int(tp.total),
@@ -410,13 +794,35 @@ class CellPlanner:
             "cycle_time_s": round(
                 float(self.t_complete if self.t_complete is not None else t_end), 4
             ),
-            "waits": len(waits),
+            "waits": len(log),
+            "wait_log": log,
             "deadlocks_detected": int(cs["deadlocks"]),
             "deadlocks_resolved": int(cs["deadlocks_resolved"]),
+            "escalations": int(cs["escalations"]),
+            "handoffs": list(self.handoffs),
+            "clearing_moves": int(cs["clearing_moves"]),
+            "refused_resolutions": int(cs["refused_resolutions"]),
+            "reentries": int(cs["reentries"]),
+            "standoffs_detected": int(self.standoffs["detected"]),
+            "standoffs_resolved": int(self.standoffs["resolved"]),
+            "standoffs_unresolved": int(unresolved),
+            "liveness_bound_s": round(float(self.liveness_bound_s), 3)
+            if self.liveness_bound_s is not None
+            else None,
+            "liveness_exceeded": bool(self.liveness_exceeded),
+            "single_robot_estimate_s": round(float(self.single_robot_estimate_s), 3),
+            "goal_rejections": list(self.goal_rejections),
             "parks": int(cs["parks"]),
             "per_robot": per_robot,
             "timeline": [e.to_dict() for e in tl],
         }
+
+
+def _mask(n: int, idx: NDArray[np.int64]) -> NDArray[np.bool_]:
+    m = np.zeros(n, dtype=bool)
+    if idx.size:
+        m[idx] = True
+    return m
 
 
 def _replace_reactive(c: PlanCommand, reactive: bool) -> PlanCommand:

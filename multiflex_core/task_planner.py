@@ -375,6 +375,66 @@ class TaskPlanner:
         r = self._running.get(robot)
         return r.assignment if r is not None else None
 
+    def allowed(self, task_id: str) -> frozenset[str]:
+        """The robots that may still do a task (its ``robots`` minus those dropped)."""
+        return self._allowed[self._idx(task_id)]
+
+    def is_pinned(self, task_id: str) -> bool:
+        """The task is pinned to a robot (``same_robot_as`` resolved)."""
+        return self._pin_robot[self._idx(task_id)] is not None
+
+    def disallow(self, task_id: str, robot: str, reason: str, t: float | None = None) -> bool:
+        """Drop ``robot`` from the robots that may do a (not yet running) task.
+
+        If no allowed robot remains the task FAILS with ``reason`` (dependents are skipped).
+
+        Returns:
+            True if the task failed because of it.
+
+        Raises:
+            TaskPlannerError: unknown task or robot, or the task runs on that robot.
+        """
+        k = self._idx(task_id)
+        self._check_robot(robot)
+        if self._state[k].terminal:
+            return False
+        if self._state[k] is TaskState.RUNNING and self._robot_of[k] == robot:
+            raise TaskPlannerError(f"task '{task_id}' runs on robot '{robot}': give it back first")
+        self._allowed[k] = self._allowed[k] - {robot}
+        if not self._allowed[k] and self._state[k] is not TaskState.RUNNING:
+            self.fail_task(task_id, reason, t)
+            return True
+        return False
+
+    def give_back(self, robot: str, task_id: str, reason: str, t: float | None = None) -> bool:
+        """The robot cannot do its running task: offer it to another allowed robot.
+
+        The robot is dropped from the task's allowed robots and the task becomes READY again
+        (it restarts at its first sub-task on the next robot). Only for a task that is not
+        pinned to the robot; with no other allowed robot the task FAILS with ``reason``.
+
+        Returns:
+            True if the task was given back (READY), False if it failed.
+
+        Raises:
+            TaskPlannerError: the robot does not run that task.
+        """
+        r = self._running_task(robot, task_id)
+        k = r.index
+        tt = self._now if t is None else float(t)
+        rest = self._allowed[k] - {robot}
+        if self._pin_robot[k] is not None or not rest:
+            why = reason if not rest else f"{reason} (pinned to '{robot}')"
+            self.fail_task(task_id, why if rest else f"{reason}; no other allowed robot", tt)
+            return False
+        del self._running[robot]
+        self._busy[robot] += max(0.0, tt - r.t_start)
+        self._idle_since[robot] = tt
+        self._allowed[k] = rest
+        self._robot_of[k] = None
+        self._make_ready(k)
+        return True
+
     def holds_part(self, robot: str) -> bool:
         """The robot has pinned work that is not finished (it holds the part)."""
         self._check_robot(robot)
