@@ -12,7 +12,23 @@ Planner, Motion Coordinator, Global Planners) and
     every cycle:      planner cycle (also right after an event) → new plans to the local planner
 
 Deterministic for a seed: the seed only varies the part arrival times (uniform jitter of
-up to ``arrival_jitter_s`` on each timed event).
+up to ``arrival_jitter_s`` on each timed event) and, when :class:`FaultConfig` turns them on,
+the timing faults.
+
+Timing faults (``SimConfig.faults``, all off by default; drawn from the seed's
+``np.random.Generator`` after the arrival times, so a seed replays them exactly):
+
+- *stale state*: per period and robot, the controller state delivered to the local planner
+  and the planner is ``1..state_delay_max`` periods old (probability ``state_delay_prob``)
+  or not delivered at all (``state_drop_prob``: the last delivered state is seen again);
+- *missed periods*: with probability ``miss_prob`` per period the loop misses
+  ``1..miss_max`` periods: the local planner does not run, the controllers hold their last
+  setpoint (the plant keeps tracking it), plans and events wait for the next period it runs;
+- *servo lag*: ``servo_tau_s`` > 0 in :class:`SimConfig` (first-order lag of the controller);
+- *plan latency*: every plan reaches the local planner ``0..plan_latency_max`` periods
+  after the planner cycle that made it (in order per robot).
+
+The clearance monitor always samples the true plant state.
 
 The summary (``SimResult.summary``) is a JSON-able dict with at least
 ``completed_tasks``, ``total_tasks``, ``skipped_tasks``, ``cycle_time_s``,
@@ -49,9 +65,193 @@ if TYPE_CHECKING:  # pragma: no cover
     from .robot import RobotModel
     from .tasks import JobSpec
 
-__all__ = ["SimConfig", "SimResult", "Simulation", "build_global_planners", "interlock_zone_of"]
+__all__ = [
+    "FaultConfig",
+    "SimConfig",
+    "SimResult",
+    "Simulation",
+    "TimingFaults",
+    "build_global_planners",
+    "interlock_zone_of",
+]
 
 MODES = ("multiflex", "single", "interlock")
+
+
+@dataclass(frozen=True, slots=True)
+class FaultConfig:
+    """Timing faults of the lockstep simulation (see the module docstring). All off by default.
+
+    Attributes:
+        state_delay_prob: per period and robot, probability that the delivered controller
+            state is old.
+        state_delay_max: how old, at most [periods] (uniform in 1..max).
+        state_drop_prob: per period and robot, probability that no state is delivered (the
+            last delivered one is seen again).
+        miss_prob: per period, probability that the loop misses periods.
+        miss_max: how many, at most [periods] (uniform in 1..max).
+        plan_latency_max: plans reach the local planner 0..this many periods after the
+            planner cycle (uniform, per plan; in order per robot).
+    """
+
+    state_delay_prob: float = 0.0
+    state_delay_max: int = 0
+    state_drop_prob: float = 0.0
+    miss_prob: float = 0.0
+    miss_max: int = 0
+    plan_latency_max: int = 0
+
+    @property
+    def active(self) -> bool:
+        return bool(
+            (self.state_delay_prob > 0.0 and self.state_delay_max > 0)
+            or self.state_drop_prob > 0.0
+            or (self.miss_prob > 0.0 and self.miss_max > 0)
+            or self.plan_latency_max > 0
+        )
+
+    def spec(self) -> str:
+        """The ``--faults`` text of this config (``parse(spec())`` gives it back)."""
+        parts = []
+        if self.state_delay_prob > 0.0 and self.state_delay_max > 0:
+            parts.append(f"delay={self.state_delay_prob:g}x{self.state_delay_max}")
+        if self.state_drop_prob > 0.0:
+            parts.append(f"drop={self.state_drop_prob:g}")
+        if self.miss_prob > 0.0 and self.miss_max > 0:
+            parts.append(f"miss={self.miss_prob:g}x{self.miss_max}")
+        if self.plan_latency_max > 0:
+            parts.append(f"latency={self.plan_latency_max}")
+        return ",".join(parts) or "none"
+
+    @classmethod
+    def parse(cls, text: str) -> FaultConfig:
+        """From ``"delay=P×N,drop=P,miss=P×N,latency=N"`` (any subset; ``x`` for ×; ``none``).
+
+        Raises:
+            ConfigError: an unknown key or a bad number.
+        """
+        from .errors import ConfigError
+
+        kw: dict[str, Any] = {}
+        text = text.strip()
+        if text in ("", "none", "off"):
+            return cls()
+        for item in text.split(","):
+            key, _, val = item.strip().partition("=")
+            try:
+                if key in ("delay", "miss"):
+                    p, _, n = val.partition("x")
+                    prob, count = float(p), int(n)
+                    if key == "delay":
+                        kw["state_delay_prob"], kw["state_delay_max"] = prob, count
+                    else:
+                        kw["miss_prob"], kw["miss_max"] = prob, count
+                elif key == "drop":
+                    kw["state_drop_prob"] = float(val)
+                elif key == "latency":
+                    kw["plan_latency_max"] = int(val)
+                else:
+                    raise ConfigError("--faults", f"unknown fault {key!r} (delay, drop, miss, latency)")
+            except ValueError:
+                raise ConfigError("--faults", f"bad value in {item!r} (e.g. delay=0.05x3)") from None
+        cfg = cls(**kw)
+        for name in ("state_delay_prob", "state_drop_prob", "miss_prob"):
+            v = getattr(cfg, name)
+            if not 0.0 <= v <= 1.0:
+                raise ConfigError("--faults", f"{name} must lie in [0, 1], got {v}")
+        for name in ("state_delay_max", "miss_max", "plan_latency_max"):
+            if getattr(cfg, name) < 0:
+                raise ConfigError("--faults", f"{name} must be >= 0")
+        return cfg
+
+
+class TimingFaults:
+    """Draws the timing faults of :class:`FaultConfig` from a generator, period by period.
+
+    Shared by :class:`Simulation` and the campaign's reference episodes
+    (``services/bench/episodes.py``). Deterministic for a generator state.
+
+    Args:
+        cfg: the faults.
+        rng: the generator (the simulation seed's).
+        n_robots: robots.
+    """
+
+    def __init__(self, cfg: FaultConfig, rng: np.random.Generator, n_robots: int) -> None:
+        self.cfg = cfg
+        self.rng = rng
+        self.n = n_robots
+        depth = max(1, int(cfg.state_delay_max)) + 1
+        self._hist_q = np.zeros((depth, n_robots, 6))
+        self._hist_dq = np.zeros((depth, n_robots, 6))
+        self._k = 0  # states pushed so far
+        self._seen_q = np.zeros((n_robots, 6))
+        self._seen_dq = np.zeros((n_robots, 6))
+        self._skip = 0
+        self.missed_periods = 0
+        self.stale_states = 0
+        self.dropped_states = 0
+        self.delayed_plans = 0
+
+    def push_state(self, q: NDArray[np.float64], dq: NDArray[np.float64]) -> None:
+        """The true controller states (R, 6) of this period."""
+        d = self._hist_q.shape[0]
+        self._hist_q[self._k % d] = q
+        self._hist_dq[self._k % d] = dq
+        if self._k == 0:
+            self._seen_q[:] = q
+            self._seen_dq[:] = dq
+        self._k += 1
+
+    def delivered(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """The states (R, 6) the local planner and the planner see this period (stale or fresh)."""
+        c = self.cfg
+        d = self._hist_q.shape[0]
+        for i in range(self.n):
+            if c.state_drop_prob > 0.0 and self.rng.random() < c.state_drop_prob:
+                self.dropped_states += 1
+                continue  # keep the last delivered state
+            age = 0
+            if c.state_delay_max > 0 and c.state_delay_prob > 0.0 and self.rng.random() < c.state_delay_prob:
+                age = int(self.rng.integers(1, c.state_delay_max + 1))
+                age = min(age, self._k - 1)
+                if age > 0:
+                    self.stale_states += 1
+            slot = (self._k - 1 - age) % d
+            self._seen_q[i] = self._hist_q[slot, i]
+            self._seen_dq[i] = self._hist_dq[slot, i]
+        return self._seen_q, self._seen_dq
+
+    def loop_runs(self) -> bool:
+        """False while the loop misses periods (drawn when a run of misses starts)."""
+        if self._skip > 0:
+            self._skip -= 1
+            self.missed_periods += 1
+            return False
+        c = self.cfg
+        if c.miss_max > 0 and c.miss_prob > 0.0 and self.rng.random() < c.miss_prob:
+            self._skip = int(self.rng.integers(1, c.miss_max + 1)) - 1
+            self.missed_periods += 1
+            return False
+        return True
+
+    def plan_delay(self) -> int:
+        """Periods a new plan takes to reach the local planner."""
+        m = self.cfg.plan_latency_max
+        if m <= 0:
+            return 0
+        k = int(self.rng.integers(0, m + 1))
+        if k:
+            self.delayed_plans += 1
+        return k
+
+    def counters(self) -> dict[str, int]:
+        return {
+            "missed_periods": self.missed_periods,
+            "stale_states": self.stale_states,
+            "dropped_states": self.dropped_states,
+            "delayed_plans": self.delayed_plans,
+        }
 
 
 @dataclass(frozen=True, slots=True)
@@ -68,6 +268,7 @@ class SimConfig:
         max_time_s: give up (``deadlock`` / incomplete) after this much virtual time.
         servo_tau_s: servo time constant of the controller model.
         cache_dir: roadmap cache directory.
+        faults: timing faults (:class:`FaultConfig`; None or all-zero: none).
     """
 
     seed: int = 0
@@ -79,6 +280,7 @@ class SimConfig:
     max_time_s: float = 1200.0
     servo_tau_s: float = 0.0
     cache_dir: Path | None = None
+    faults: FaultConfig | None = None
 
 
 @dataclass(slots=True)
@@ -240,6 +442,10 @@ class Simulation:
         self.plant_params = [PlantParams.from_model(m, tau_s=cfg.servo_tau_s) for m in lp_models]
         self.clock = VirtualClock()
         self._holding_pending: dict[int, dict[int, bool]] = {i: {} for i in range(len(self.names))}
+        # timing faults continue the seed's generator after the arrival times (none: no draws)
+        self.faults: TimingFaults | None = None
+        if cfg.faults is not None and cfg.faults.active:
+            self.faults = TimingFaults(cfg.faults, rng, len(self.names))
 
     def run(self, probe: Callable[[float, Simulation], None] | None = None) -> SimResult:
         """Run until every task ended, or ``max_time_s``.
@@ -262,6 +468,9 @@ class Simulation:
         overruns = 0
         max_steps = int(self.cfg.max_time_s / T) + 1
         t = 0.0
+        faults = self.faults
+        if faults is not None:
+            return self._run_with_faults(probe, inp, out, reactive, max_steps)
         while steps < max_steps:
             t = self.clock.now()
             if event_pending or t >= next_plan - 1e-12:
@@ -316,6 +525,107 @@ class Simulation:
                 elif out.phase[i] == int(RobotPhase.FAULT):
                     self.planner.on_fault(name, "local planner fault", t_next)
         del overruns
+        return self._result(steps)
+
+    def _run_with_faults(
+        self,
+        probe: Callable[[float, Simulation], None] | None,
+        inp: LocalPlannerInput,
+        out: LocalPlannerOutput,
+        reactive: NDArray[np.bool_],
+        max_steps: int,
+    ) -> SimResult:
+        """:meth:`run` with timing faults (see the module docstring): the same period, with
+        stale states delivered, missed periods (setpoint held), plans delivered late."""
+        faults = self.faults
+        assert faults is not None
+        n = len(self.names)
+        T = self.T
+        q_true = np.zeros((n, 6))
+        dq_true = np.zeros((n, 6))
+        pending: list[tuple[int, int, Any]] = []  # (due step, robot, command), in order
+        last_due = [0] * n
+        for i in range(n):  # a loop that misses its first period holds the start pose
+            out.q_cmd[i] = self.plants[i].q
+        next_plan = 0.0
+        event_pending = True
+        steps = 0
+        while steps < max_steps:
+            t = self.clock.now()
+            for i in range(n):
+                q_true[i] = self.plants[i].q
+                dq_true[i] = self.plants[i].dq
+            faults.push_state(q_true, dq_true)
+            q_seen, dq_seen = faults.delivered()
+            runs = faults.loop_runs()
+            if event_pending or t >= next_plan - 1e-12:
+                for i, name in enumerate(self.names):
+                    moving = bool(np.max(np.abs(dq_seen[i])) > 1e-3)
+                    self.planner.observe(name, q_seen[i].copy(), moving)
+                for c in self.planner.cycle(t):
+                    i = self.names.index(c.robot)
+                    due = max(steps + faults.plan_delay(), last_due[i])
+                    last_due[i] = due
+                    pending.append((due, i, c))
+                if not event_pending:
+                    next_plan += self.cycle_s
+                event_pending = False
+                if self.planner.complete and self.planner.t_complete is not None:
+                    break
+            if runs and pending:
+                keep = []
+                for due, i, c in pending:
+                    if due > steps:
+                        keep.append((due, i, c))
+                        continue
+                    self.local.set_plan(
+                        i,
+                        c.seq,
+                        c.path,
+                        reactive=c.reactive,
+                        speed_scale=c.speed_scale,
+                        duration_s=c.duration_s,
+                        hold_only=c.waiting,
+                    )
+                    reactive[i] = c.reactive
+                    if c.holding is not None:
+                        self._holding_pending[i][c.seq] = c.holding
+                pending = keep
+            if runs:
+                inp.t = t
+                inp.q[:] = q_seen
+                inp.dq[:] = dq_seen
+                self.local.update(inp, out)
+            # a missed period: the controllers hold (track) the last setpoint
+            for i in range(n):
+                step(self.plants[i], out.q_cmd[i], T, self.plant_params[i])
+                q_true[i] = self.plants[i].q
+            self.monitor.update(t + T, q_true, reactive)
+            self.reactive = reactive
+            t_next = self.clock.advance(T)
+            if probe is not None:
+                probe(t_next, self)
+            steps += 1
+            if not runs:
+                continue
+            for i, name in enumerate(self.names):
+                seq = int(out.done_seq[i])
+                if seq:
+                    out.done_seq[i] = 0
+                    h = self._holding_pending[i].pop(seq, None)
+                    if h is not None:
+                        self.local.set_holding(i, h)
+                        self.monitor.set_holding(i, h)
+                    self.planner.observe(name, q_seen[i].copy(), False)
+                    self.planner.on_done(name, seq, t_next)
+                    event_pending = True
+                elif out.phase[i] == int(RobotPhase.FAULT):
+                    self.planner.on_fault(name, "local planner fault", t_next)
+        res = self._result(steps)
+        res.summary["faults"] = {"spec": faults.cfg.spec(), **faults.counters()}
+        return res
+
+    def _result(self, steps: int) -> SimResult:
         t_end = self.clock.now()
         summary = self.planner.summary(t_end)
         incomplete = not self.planner.complete
