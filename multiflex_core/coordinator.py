@@ -65,8 +65,8 @@ time, never silently:
    obstacles (the "replan with the other robot as an obstacle" rung); a NO_PATH wait climbs
    the same ladder.
 
-Ageing (fairness): a waiting robot's effective priority grows by one every ``ageing_s``
-of waiting, so a robot that keeps winning the same shared station cannot starve a
+Ageing (fairness): a waiting robot's effective priority grows by one per ``ageing_s``
+of waiting (continuously; ties go to the fixed priority), so a robot that keeps winning the same shared station cannot starve a
 lower-priority one (rule 2 and the processing order use the effective priority).
 
 Resumption rule. A non-reactive request (NRM, NMA, or the first sub-task of a bundle) was
@@ -245,7 +245,7 @@ class CoordinatorConfig:
     cycle_s: float = 0.04
     max_resolutions: int = 3
     wait_timeout_s: float = 120.0
-    ageing_s: float = 4.0
+    ageing_s: float = 1.0
     resume_tol_rad: float = 0.02
     clearing_candidates: int = 40
 
@@ -445,11 +445,11 @@ class MotionCoordinator:
         return self._slots[robot].priority
 
     def effective_priority(self, robot: str) -> float:
-        """Priority plus ageing: one level per ``ageing_s`` of the current Wait."""
+        """Priority plus ageing: one level per ``ageing_s`` of the current Wait (continuous)."""
         s = self._slots[robot]
         if s.waiting is None or self.cfg.ageing_s <= 0.0:
             return float(s.priority)
-        return float(s.priority) + float(np.floor(max(0.0, self._now - s.wait_t0) / self.cfg.ageing_s))
+        return float(s.priority) + max(0.0, self._now - s.wait_t0) / self.cfg.ageing_s
 
     def bodies_near(self, robot: str, distance_m: float) -> list[str]:
         """Other robots whose bodies are within about ``distance_m`` of this robot's body

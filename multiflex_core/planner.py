@@ -471,6 +471,7 @@ class CellPlanner:
             if tp.state(task.id).terminal:
                 continue
             durations: dict[str, float] = {}
+            whys: list[str] = []
             for robot in [r for r in self.robot_names if r in tp.allowed(task.id)]:
                 q = self.park[robot].copy()
                 m = self.models[robot]
@@ -529,10 +530,12 @@ class CellPlanner:
                     out.append(rec)
                     self.goal_rejections.append(rec)
                     self._note(f"goal check: {why}")
-                    tp.disallow(task.id, robot, f"no allowed robot can reach its goals: {why}", t)
+                    whys.append(why)
+                    full = "no allowed robot can reach its goals: " + "; ".join(whys)
+                    tp.disallow(task.id, robot, full, t)
                     if tp.state(task.id).terminal:
                         self.failures.append(
-                            {"robot": robot, "task": task.id, "subtask": -1, "reason": why, "t_s": t}
+                            {"robot": robot, "task": task.id, "subtask": -1, "reason": full, "t_s": t}
                         )
                         break
                 else:
