@@ -123,8 +123,24 @@ class LocalPlannerConfig:
             0 disables it.
         slow_min_scale: the slowest reference scale it applies.
         oscillation_rad: a reactive motion whose distance to its goal (∞-norm) grows by more
-            than this after having shrunk counts one oscillation (advancing and retreating
-            without reaching the goal, the paper's failure mode of pure reactive planning).
+            than this above its last local minimum is *pushed back* once [rad].
+        oscillation_pushbacks, oscillation_window_s: ``oscillation_pushbacks`` push-backs
+            within ``oscillation_window_s`` without progress (see ``progress_rad``) make an
+            oscillation episode; every push-back of the episode is counted in
+            ``counters()["oscillations"]`` (advancing and retreating without reaching the
+            goal, the paper's failure mode of pure reactive planning). A single push-back
+            (ordinary interaction: one robot yields to another once) is not counted.
+        progress_rad: the distance to the goal (∞-norm) must shrink by this below its last
+            progress mark to count as progress [rad]; progress resets the push-back count
+            and the per-robot ``no_progress_s`` output.
+        barrier_decel_mps2: the braking barrier's Cartesian deceleration per robot along d̂
+            [m/s²] (upper bound; see "Clearance guarantee"). A row's own part is
+            ``min(barrier_decel_mps2, barrier_brake_fraction·Σ_j |d̂ᵀJ_j|·q̈_max,j)``.
+        barrier_brake_fraction: β, the fraction of the acceleration-limited deceleration
+            along d̂ the barrier relies on (the rest covers the change of J and d̂ while
+            braking, and joints whose box is cut by position or velocity limits).
+        barrier_latency_periods: periods of latency the braking barrier allows for (the
+            other robot's velocity is one period old when the first robot is stepped).
         escape_decel_mps2: a collision row that joint-wise full braking cannot satisfy (the
             robot comes in too fast, or it is inside d_eq) is relaxed to ask for this much
             deceleration / acceleration away along the row per period, within what the joint
@@ -154,6 +170,12 @@ class LocalPlannerConfig:
     slow_min_scale: float = 0.2
     oscillation_rad: float = 0.05
     escape_decel_mps2: float = 3.0
+    barrier_decel_mps2: float = 3.0
+    barrier_brake_fraction: float = 0.5
+    barrier_latency_periods: float = 1.0
+    oscillation_pushbacks: int = 2
+    oscillation_window_s: float = 10.0
+    progress_rad: float = 0.01
 
     @classmethod
     def from_mapping(cls, m: dict[str, object] | None) -> LocalPlannerConfig:
@@ -179,6 +201,15 @@ class LocalPlannerConfig:
             max_rows=self.max_rows,
             braking_bound=True,
         )
+
+    @property
+    def escape_decel(self) -> float:
+        """Deceleration a relaxed row asks for along d̂ [m/s²]: never below the braking
+        barrier's ``barrier_decel_mps2 / barrier_brake_fraction`` — a robot pushed above its
+        braking curve (by the change of J and d̂ along the motion, which the one-step rows
+        do not see) gets back under it."""
+        beta = self.barrier_brake_fraction if self.barrier_brake_fraction > 0.0 else 1.0
+        return max(self.escape_decel_mps2, self.barrier_decel_mps2 / beta)
 
 
 @dataclass(slots=True)
@@ -218,6 +249,11 @@ class LocalPlannerOutput:
         progress: per robot, fraction of the active plan's reference time.
         min_distance: per robot, smallest distance to anything seen this period [m].
         n_rows: per robot, collision rows used.
+        rows_active: per robot, 1 when a collision row binds the command this period (the
+            robot is held back or pushed by a collision constraint), else 0.
+        no_progress_s: per robot, time since a reactive motion last made progress towards
+            its goal (``progress_rad``) [s]; 0 when not in a reactive motion. With
+            ``rows_active`` this is the standoff signal for the planning side.
     """
 
     q_cmd: NDArray[np.float64]
@@ -228,6 +264,8 @@ class LocalPlannerOutput:
     progress: NDArray[np.float64]
     min_distance: NDArray[np.float64]
     n_rows: NDArray[np.int64]
+    rows_active: NDArray[np.int64] = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    no_progress_s: NDArray[np.float64] = field(default_factory=lambda: np.zeros(0))
 
     @classmethod
     def zeros(cls, n_robots: int) -> LocalPlannerOutput:
@@ -240,6 +278,8 @@ class LocalPlannerOutput:
             np.zeros(n_robots),
             np.full(n_robots, np.inf),
             np.zeros(n_robots, dtype=np.int64),
+            np.zeros(n_robots, dtype=np.int64),
+            np.zeros(n_robots),
         )
 
 
@@ -502,6 +542,261 @@ def _closing_speed(
 
 
 @numba.njit(cache=True)
+def _collect_pairs_barrier(
+    D: NDArray[np.float64],
+    D_prev: NDArray[np.float64],
+    prev_ok: bool,
+    PA: NDArray[np.float64],
+    PB: NDArray[np.float64],
+    NN: NDArray[np.float64],
+    active_a: NDArray[np.bool_],
+    active_b: NDArray[np.bool_],
+    d_react: float,
+    d_eq: float,
+    c_slack: float,
+    c_unknown: float,
+    c_min: float,
+    a_act: float,
+    tau: float,
+    T: float,
+    src: int,
+    buf_d: NDArray[np.float64],
+    buf_pa: NDArray[np.float64],
+    buf_pb: NDArray[np.float64],
+    buf_n: NDArray[np.float64],
+    buf_dr: NDArray[np.float64],
+    buf_act: NDArray[np.float64],
+    buf_cap: NDArray[np.int64],
+    buf_ocap: NDArray[np.int64],
+    buf_src: NDArray[np.int64],
+    n: int,
+) -> tuple[int, float]:
+    """Collect the pairs within their speed-dependent activation distance.
+
+    Per pair, the closing speed is estimated from the distance rate over the last period,
+    ``c = (D_prev − D)/T`` (``c_unknown`` when there is no previous distance), plus
+    ``c_slack`` (how much it can grow until the next command takes effect); the pair is
+    collected when ``D < d_act = max(d_react, d_eq + c·τ + c²/(2·a_act))`` — the braking
+    distance at ``a_act`` plus τ of latency. When more pairs qualify than the buffer holds,
+    it keeps the most urgent ones: the smallest time to d_eq, ``(D − d_eq)/(c + c_min)``
+    (``buf_act``); ``buf_dr`` is the log barrier's d_react. Copies
+    ``D`` into ``D_prev`` (every entry) for the next period. Returns the new count and the
+    smallest distance of all (active) pairs.
+    """
+    cap = buf_d.shape[0]
+    dmin = np.inf
+    na, nb = D.shape
+    inv_T = 1.0 / T
+    for a in range(na):
+        for b in range(nb):
+            d = D[a, b]
+            dp = D_prev[a, b]
+            D_prev[a, b] = d
+            if not (active_a[a] and active_b[b]):
+                continue
+            if d < dmin:
+                dmin = d
+            if not np.isfinite(d):
+                continue
+            if prev_ok and np.isfinite(dp):
+                c = (dp - d) * inv_T
+                if c < 0.0:
+                    c = 0.0
+            else:
+                c = c_unknown
+            c += c_slack
+            d_act = d_eq + c * tau + 0.5 * c * c / a_act
+            if d_act < d_react:
+                d_act = d_react
+            if d >= d_act:
+                continue
+            key = (d - d_eq) / (c + c_min)  # time to d_eq at the closing speed (urgency)
+            if n < cap:
+                k = n
+                n += 1
+            else:  # replace the least urgent kept pair if this one is more urgent
+                k = 0
+                for j in range(1, cap):
+                    if buf_act[j] > buf_act[k]:
+                        k = j
+                if buf_act[k] <= key:
+                    continue
+            buf_d[k] = d
+            for cc in range(3):
+                buf_pa[k, cc] = PA[a, b, cc]
+                buf_pb[k, cc] = PB[a, b, cc]
+                buf_n[k, cc] = NN[a, b, cc]
+            buf_cap[k] = a
+            buf_ocap[k] = b
+            buf_src[k] = src
+            buf_dr[k] = d_react
+            buf_act[k] = key
+    return n, dmin
+
+
+@numba.njit(cache=True)
+def _braking_speed(e: float, a: float, tau: float) -> float:
+    """Largest closing speed c [m/s] with ``c·τ + c²/(2a) ≤ e`` (0 for e ≤ 0)."""
+    if e <= 0.0:
+        return 0.0
+    if a <= 1e-9:
+        return e / tau
+    return a * (-tau + math.sqrt(tau * tau + 2.0 * e / a))
+
+
+@numba.njit(cache=True)
+def _assemble_barrier_rows(
+    n: int,
+    buf_d: NDArray[np.float64],
+    buf_n: NDArray[np.float64],
+    buf_dr: NDArray[np.float64],
+    buf_src: NDArray[np.int64],
+    J: NDArray[np.float64],
+    v_r: NDArray[np.float64],
+    a_other: NDArray[np.float64],
+    dq: NDArray[np.float64],
+    ddq_max: NDArray[np.float64],
+    alpha: float,
+    d_eq: float,
+    a_fix: float,
+    beta: float,
+    tau: float,
+    T: float,
+    G: NDArray[np.float64],
+    h: NDArray[np.float64],
+) -> int:
+    """Rows ``G q̇ ≤ h`` for the collected pairs: the paper's log barrier and a braking barrier.
+
+    Per pair, with d̂ = −n, g = d̂ᵀJ, closing speed ``c = g·q̇[k+1] − d̂ᵀv_r`` (d̂ᵀv_r
+    clipped to ≤ 0: no credit for the other robot's retreat), the allowed closing speed is
+
+        A = min(max(−α·log((d_react − d)/(d_react − d_eq)), c_k − a·T)  [only for d < d_react],
+                B(d − d_eq)),   B(e) = a(−τ + sqrt(τ² + 2e/a))
+
+    with ``c_k = g·q̇[k] − d̂ᵀv_r`` the current closing speed: the log barrier may ask for at
+    most ``a·T`` of deceleration per period (the paper's barrier alone asks for more than
+    the joints can give when a pair enters d_react fast).
+
+    B is the largest speed from which the pair still stops before d_eq when it closes at
+    that speed for τ (half a period of discrete stepping plus the latency) and then
+    decelerates at ``a`` along d̂. ``a = min(a_fix, β·Σ_j|g_j|·q̈_max,j)`` (this robot),
+    plus the other robot's own part ``a_other[k]`` (0 for a static object or a robot whose
+    rows are off): never more than the QP box can give along d̂, so once on the braking
+    curve the row stays reachable from one period to the next (each period asks for at
+    most ``a·T`` less closing speed). Pairs beyond d_react whose closing speed cannot
+    exceed B next period even at full joint acceleration (``g·q̇ + Σ|g_j| q̈_max,j T``)
+    cannot bind: they are dropped. Rows are compacted in place (``buf_d``, ``buf_n``,
+    ``buf_src``, ``v_r`` follow); returns the number of rows.
+    """
+    max_log = 3.0  # bounds the demanded separation speed when deep inside d_eq
+    m = 0
+    for k in range(n):
+        dx = -buf_n[k, 0]
+        dy = -buf_n[k, 1]
+        dz = -buf_n[k, 2]
+        gq = 0.0
+        ga = 0.0
+        for j in range(6):
+            g = dx * J[k, 0, j] + dy * J[k, 1, j] + dz * J[k, 2, j]
+            G[m, j] = g
+            gq += g * dq[j]
+            ga += abs(g) * ddq_max[j]
+        vr = dx * v_r[k, 0] + dy * v_r[k, 1] + dz * v_r[k, 2]
+        if vr > 0.0:
+            vr = 0.0
+        a = beta * ga
+        if a > a_fix:
+            a = a_fix
+        a += a_other[k]
+        d = buf_d[k]
+        allowed = _braking_speed(d - d_eq, a, tau)
+        if d < buf_dr[k]:
+            ratio = (buf_dr[k] - d) / (buf_dr[k] - d_eq)
+            lg = math.log(ratio)
+            if lg > max_log:
+                lg = max_log
+            lb = -alpha * lg
+            # the log barrier never asks for more than a·T less closing speed per period
+            # (reachable); the braking curve B stays the upper bound
+            reach = gq - vr - a * T
+            if lb < reach:
+                lb = reach
+            if lb < allowed:
+                allowed = lb
+        elif gq + ga * T - vr <= allowed:
+            continue  # beyond d_react and cannot close faster than B next period
+        h[m] = vr + allowed
+        if m != k:
+            buf_d[m] = d
+            buf_src[m] = buf_src[k]
+            for c in range(3):
+                buf_n[m, c] = buf_n[k, c]
+                v_r[m, c] = v_r[k, c]
+        m += 1
+    return m
+
+
+@numba.njit(cache=True)
+def _scatter_vr_a(
+    n: int,
+    buf_src: NDArray[np.int64],
+    j: int,
+    Jo: NDArray[np.float64],
+    dq_j: NDArray[np.float64],
+    ddq_max_j: NDArray[np.float64],
+    buf_n: NDArray[np.float64],
+    a_scale: float,
+    a_fix: float,
+    v_r: NDArray[np.float64],
+    a_other: NDArray[np.float64],
+) -> None:
+    """As :func:`_scatter_vr`, and the other robot's own braking deceleration along d̂:
+    ``a_other[k] = min(a_fix, a_scale·Σ_i |n_kᵀ J_j(p_k)_i|·q̈_max,i)`` (a_scale = β when
+    robot j reacts, 0 when its rows are off)."""
+    m = 0
+    for k in range(n):
+        if buf_src[k] == j:
+            for c in range(3):
+                acc = 0.0
+                for i in range(6):
+                    acc += Jo[m, c, i] * dq_j[i]
+                v_r[k, c] = acc
+            ga = 0.0
+            for i in range(6):
+                g = buf_n[k, 0] * Jo[m, 0, i] + buf_n[k, 1] * Jo[m, 1, i] + buf_n[k, 2] * Jo[m, 2, i]
+                ga += abs(g) * ddq_max_j[i]
+            a = a_scale * ga
+            a_other[k] = a_fix if a > a_fix else a
+            m += 1
+
+
+@numba.njit(cache=True)
+def _speed_bounds(
+    lever: NDArray[np.float64], dq: NDArray[np.float64], ddq_max: NDArray[np.float64]
+) -> tuple[float, float]:
+    """(Σ_j lever_j·|q̇_j|, Σ_j lever_j·q̈_max,j): bounds on any capsule point's speed
+    [m/s] and on its acceleration from the joint accelerations [m/s²]."""
+    v = 0.0
+    a = 0.0
+    for j in range(lever.shape[0]):
+        v += lever[j] * abs(dq[j])
+        a += lever[j] * ddq_max[j]
+    return v, a
+
+
+@numba.njit(cache=True)
+def _rows_binding(n: int, G: NDArray[np.float64], h: NDArray[np.float64], v: NDArray[np.float64]) -> int:
+    """1 when some row ``G_k v ≤ h_k`` is active (within 1e-6 m/s) at the command, else 0."""
+    for k in range(n):
+        g = 0.0
+        for j in range(6):
+            g += G[k, j] * v[j]
+        if g >= h[k] - 1e-6:
+            return 1
+    return 0
+
+
+@numba.njit(cache=True)
 def _gather_src(
     n: int,
     buf_src: NDArray[np.int64],
@@ -567,6 +862,11 @@ class _RobotBuffers:
     PB_static: NDArray[np.float64]
     N_static: NDArray[np.float64]
     active_moving: NDArray[np.bool_]
+    buf_act: NDArray[np.float64]  # per collected pair: its activation distance [m]
+    a_other: NDArray[np.float64]  # per row: the other robot's braking deceleration along d̂
+    D_static_prev: NDArray[np.float64]  # last period's static distances (closing speed)
+    prev_ok_static: bool = False  # D_static_prev holds last period's distances
+    prev_ok_rr: bool = False  # the robot-robot D_prev buffers hold last period's distances
     tau: float = 0.0
     d_robot: float = np.inf  # distance to the nearest other robot, last period [m]
     closing: float = 1.0  # reference scale from closing speed vs braking distance, last period
@@ -575,7 +875,12 @@ class _RobotBuffers:
     t_done: float = -1.0
     faults: int = 0
     fallbacks: int = 0
-    best_err: float = np.inf  # closest the robot came to its plan's end so far [rad]
+    best_err: float = np.inf  # local minimum of the distance to the plan's end [rad]
+    peak_err: float = np.inf  # local maximum after a push-back (retreating while finite)
+    mark_err: float = np.inf  # progress mark: the distance to the goal at the last progress
+    t_progress: float = -1.0  # time of the last progress (-1: set at the next period)
+    pushbacks: int = 0  # push-backs since the last progress (within the window)
+    t_push: float = 0.0  # time of the first push-back of the current episode
     oscillations: int = 0
     slow_lag: int = 0  # periods the reference waited for a lagging robot
     slow_closing: int = 0  # periods the reference was slowed by speed and separation
@@ -655,6 +960,9 @@ class LocalPlanner:
                     PB_static=np.zeros((nc, max(n_static, 1), 3)),
                     N_static=np.zeros((nc, max(n_static, 1), 3)),
                     active_moving=np.zeros(nc, dtype=bool),
+                    buf_act=np.zeros(cap),
+                    a_other=np.zeros(cap),
+                    D_static_prev=np.full((nc, max(n_static, 1)), np.inf),
                 )
             )
         # robot-robot pair buffers, one per ordered pair (i, j), i != j
@@ -668,6 +976,8 @@ class LocalPlanner:
                         np.zeros((ri.n_capsules, rj.n_capsules, 3)),
                         np.zeros((ri.n_capsules, rj.n_capsules, 3)),
                     )
+        self._rr_prev = {k: np.full(v[0].shape, np.inf) for k, v in self._rr.items()}
+        self._lever = [np.ascontiguousarray(r.max_point_speed_bound(), dtype=float) for r in robots]
         self._pair_list = [(i, j) for i in range(self.n) for j in range(self.n) if i != j]
         self._caps = [np.zeros((r.n_capsules, 2, 3)) for r in robots]
         self._g_idx = np.zeros(cap, dtype=np.int64)
@@ -706,6 +1016,8 @@ class LocalPlanner:
         b = self._buf[i]
         b.plan = None
         b.phase = int(RobotPhase.HOLD)
+        b.prev_ok_static = False
+        b.prev_ok_rr = False
         self.synced[i] = True
 
     def set_plan(
@@ -746,6 +1058,10 @@ class LocalPlanner:
         b.tau = 0.0
         b.t_done = -1.0
         b.best_err = np.inf
+        b.peak_err = np.inf
+        b.mark_err = np.inf
+        b.t_progress = -1.0
+        b.pushbacks = 0
         b.phase = int(RobotPhase.MOVING)
 
     def set_holding(self, i: int, holding: bool) -> None:
@@ -880,22 +1196,20 @@ class LocalPlanner:
             b.fallbacks += 1
             ret = 1
         out.qp_status[i] = int(st)
+        out.rows_active[i] = _rows_binding(n_rows, b.G, b.h, b.dq_next) if n_rows else 0
         q += b.dq_next * self.T
         dq[:] = b.dq_next
         out.q_cmd[i] = q
         out.dq_cmd[i] = dq
 
         # 4. completion
+        out.no_progress_s[i] = 0.0
         if plan is None:
             out.phase[i] = int(RobotPhase.HOLD)
         elif b.phase == int(RobotPhase.MOVING):
             if plan.reactive and not plan.hold_only:
-                e_goal = float(np.max(np.abs(q - plan.q_end)))
-                if e_goal < b.best_err:
-                    b.best_err = e_goal
-                elif e_goal > b.best_err + cfg.oscillation_rad:
-                    b.oscillations += 1  # pushed back: count it, then watch from here
-                    b.best_err = e_goal
+                self._watch_progress(b, float(np.max(np.abs(q - plan.q_end))), t)
+                out.no_progress_s[i] = t - b.t_progress
             traj_done = b.tau >= plan.trajectory.duration
             if plan.hold_only:
                 out.phase[i] = int(RobotPhase.MOVING)
@@ -913,6 +1227,35 @@ class LocalPlanner:
             out.phase[i] = b.phase
         return ret
 
+    def _watch_progress(self, b: _RobotBuffers, e_goal: float, t: float) -> None:
+        """Progress towards the goal, push-backs and oscillation episodes (module docstring)."""
+        cfg = self.cfg
+        if b.t_progress < 0.0:
+            b.t_progress = t
+        if e_goal < b.mark_err - cfg.progress_rad or b.mark_err == np.inf:
+            b.mark_err = e_goal  # progress: a new best by more than progress_rad
+            b.t_progress = t
+            b.pushbacks = 0
+        if b.peak_err != np.inf:  # retreating after a push-back: wait for the turn
+            if e_goal > b.peak_err:
+                b.peak_err = e_goal
+            elif e_goal < b.peak_err - cfg.oscillation_rad:
+                b.peak_err = np.inf  # advancing again
+                b.best_err = e_goal
+        elif e_goal < b.best_err:
+            b.best_err = e_goal
+        elif e_goal > b.best_err + cfg.oscillation_rad:  # pushed back from its local minimum
+            b.peak_err = e_goal
+            if b.pushbacks == 0 or t - b.t_push > cfg.oscillation_window_s:
+                b.pushbacks = 0
+                b.t_push = t
+            b.pushbacks += 1
+            n_min = cfg.oscillation_pushbacks
+            if b.pushbacks == n_min:
+                b.oscillations += n_min  # the episode's push-backs so far
+            elif b.pushbacks > n_min:
+                b.oscillations += 1
+
     def _rows(self, i: int) -> tuple[int, float]:
         cfg = self.cfg
         b = self._buf[i]
@@ -923,17 +1266,25 @@ class LocalPlanner:
         n = 0
         dmin = np.inf
         b.closing = 1.0
+        T = self.T
+        tau = (0.5 + cfg.barrier_latency_periods) * T
+        a_fix = cfg.barrier_decel_mps2
+        v_i, acc_i = _speed_bounds(self._lever[i], self.dq[i], r.ddq_max)
         for j in range(self.n):
             if j == i:
                 continue
             D, PA, PB, NN = self._rr[(i, j)]
             rj = self.robots[j]
             self._pair_cc(caps, r.capsule_radius, self._caps[j], rj.capsule_radius, D, PA, PB, NN)
-            n, dm = _collect_pairs(
-                D, PA, PB, NN, b.active_moving, rj.capsule_active, cfg.d_react, j,
-                b.buf_d, b.buf_pa, b.buf_pb, b.buf_n, b.buf_dr, b.buf_cap, b.buf_ocap, b.buf_src, n,
+            v_j, acc_j = _speed_bounds(self._lever[j], self.dq[j], rj.ddq_max)
+            n, dm = _collect_pairs_barrier(
+                D, self._rr_prev[(i, j)], b.prev_ok_rr, PA, PB, NN, b.active_moving, rj.capsule_active,
+                cfg.d_react, cfg.d_eq, 1.5 * T * (acc_i + acc_j), v_i + v_j, 0.05, a_fix, tau, T, j,
+                b.buf_d, b.buf_pa, b.buf_pb, b.buf_n, b.buf_dr, b.buf_act, b.buf_cap, b.buf_ocap,
+                b.buf_src, n,
             )  # fmt: skip
             dmin = min(dmin, dm)
+        b.prev_ok_rr = True
         b.d_robot = dmin
         if self._n_static:
             self._pair_cs(
@@ -941,29 +1292,45 @@ class LocalPlanner:
             )
             # structural pairs (always within d_react, e.g. the turret over its table) are masked
             np.copyto(b.D_static, np.inf, where=self._structural[i])
-            n, dm = _collect_pairs(
-                b.D_static, b.PA_static, b.PB_static, b.N_static, b.active_moving, self._static_active,
-                cfg.d_react_static, -1, b.buf_d, b.buf_pa, b.buf_pb, b.buf_n, b.buf_dr, b.buf_cap,
-                b.buf_ocap, b.buf_src, n,
+            n, dm = _collect_pairs_barrier(
+                b.D_static, b.D_static_prev, b.prev_ok_static, b.PA_static, b.PB_static, b.N_static,
+                b.active_moving, self._static_active, cfg.d_react_static, cfg.d_eq, 1.5 * T * acc_i,
+                v_i, 0.05, a_fix, tau, T, -1, b.buf_d, b.buf_pa, b.buf_pb, b.buf_n, b.buf_dr, b.buf_act,
+                b.buf_cap, b.buf_ocap, b.buf_src, n,
             )  # fmt: skip
+            b.prev_ok_static = True
             dmin = min(dmin, dm)
         if n == 0:
             return 0, dmin
-        # Jacobians at the robot's points; object velocity at the other robot's points
+        # Jacobians at the robot's points; object velocity (and its own braking along d̂) at
+        # the other robot's points
         r.point_jacobians(b.buf_cap[:n], b.buf_pa[:n], b.J[:n])
         b.v_r[:n] = 0.0
+        b.a_other[:n] = 0.0
+        beta = cfg.barrier_brake_fraction
         for j in range(self.n):
             if j == i:
                 continue
             m = _gather_src(n, b.buf_src, j, b.buf_ocap, b.buf_pb, self._g_idx, self._g_pts)
             if m:
-                self.robots[j].point_jacobians(self._g_idx[:m], self._g_pts[:m], self._g_J[:m])
-                _scatter_vr(n, b.buf_src, j, self._g_J, self.dq[j], b.v_r)
-        _assemble_rows(n, b.buf_d, b.buf_n, b.buf_dr, b.J, b.v_r, cfg.alpha, cfg.d_eq, b.G, b.h)
+                rj = self.robots[j]
+                rj.point_jacobians(self._g_idx[:m], self._g_pts[:m], self._g_J[:m])
+                pj = self._buf[j].plan
+                a_scale = beta if (pj is None or pj.reactive) else 0.0  # does robot j brake too?
+                _scatter_vr_a(
+                    n, b.buf_src, j, self._g_J, self.dq[j], rj.ddq_max, b.buf_n, a_scale, a_fix,
+                    b.v_r, b.a_other,
+                )  # fmt: skip
+        n = _assemble_barrier_rows(
+            n, b.buf_d, b.buf_n, b.buf_dr, b.buf_src, b.J, b.v_r, b.a_other, self.dq[i], r.ddq_max,
+            cfg.alpha, cfg.d_eq, a_fix, beta, tau, T, b.G, b.h,
+        )  # fmt: skip
+        if n == 0:
+            return 0, dmin
         b.closing = _closing_speed(n, b.buf_src, b.buf_d, b.G, self.dq[i], b.buf_n, b.v_r, cfg.d_eq, cfg.brake_decel_mps2)
         self.relaxed_rows += _relax_rows(
-            n, b.G, b.h, self.q[i], self.dq[i], r.q_min, r.q_max, r.dq_max, r.ddq_max, self.T, 1e-6,
-            cfg.escape_decel_mps2, b.relax_work,
+            n, b.G, b.h, self.q[i], self.dq[i], r.q_min, r.q_max, r.dq_max, r.ddq_max, T, 1e-6,
+            cfg.escape_decel, b.relax_work,
         )  # fmt: skip
         return n, dmin
 
@@ -988,6 +1355,8 @@ class LocalPlanner:
             )  # fmt: skip
             dmin = min(dmin, dm)
         b.d_robot = dmin
+        b.prev_ok_rr = False  # no closing-speed history while the rows are off
+        b.prev_ok_static = False
         return dmin
 
     # ------------------------------------------------------------------ start-up
@@ -1006,7 +1375,7 @@ class LocalPlanner:
 
         saved = self.cfg
         relaxed = self.relaxed_rows
-        keep = [(b.closing, b.d_robot) for b in self._buf]
+        keep = [(b.closing, b.d_robot, b.prev_ok_rr, b.prev_ok_static) for b in self._buf]
         try:
             self.cfg = dataclasses.replace(saved, d_react=1e3, d_react_static=1e3)
             for i, r in enumerate(self.robots):
@@ -1018,6 +1387,8 @@ class LocalPlanner:
         finally:
             self.cfg = saved
             self.relaxed_rows = relaxed
-            for b, (closing, d_robot) in zip(self._buf, keep, strict=True):
+            for b, (closing, d_robot, ok_rr, ok_st) in zip(self._buf, keep, strict=True):
                 b.closing = closing
                 b.d_robot = d_robot
+                b.prev_ok_rr = ok_rr
+                b.prev_ok_static = ok_st
