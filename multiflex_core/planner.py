@@ -587,8 +587,8 @@ class CellPlanner:
             if a is not None:
                 cur = tp.current_subtask(r)
                 self._fail(r, a.task_id, cur.index if cur is not None else -1, why, t)
-        for tid, state in tp.states().items():
-            if not state.terminal:
+        for tid in list(tp.states()):
+            if not tp.state(tid).terminal:
                 tp.fail_task(tid, why, t)
         self._check_complete(t)
 

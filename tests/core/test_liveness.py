@@ -72,7 +72,7 @@ subtasks = [
 def test_crossing_goals_no_livelock(cell, planners):
     """Seen: the resolver 'parked' r2 at its park pose every 0.16 s for 300 s (livelock)."""
     sim, s = _run(cell, planners, CROSSING_JOB, max_time_s=120.0)
-    assert s["completed_tasks"] == 2, (s["failures"], s["wait_log"])
+    assert s["completed_tasks"] == 2, (s["failures"], s.get("wait_log"))
     assert not s["deadlock"]
     assert s["cycle_time_s"] < 60.0
     # a parked robot is never 'parked' again as a resolution: few, real resolutions
@@ -101,7 +101,7 @@ subtasks = [
 def test_idle_robot_at_park_blocking_a_goal_is_moved(cell, planners):
     """Seen: an idle robot at its park pose blocked a goal for the whole run, unreported."""
     sim, s = _run(cell, planners, IDLE_BLOCKER_JOB, max_time_s=120.0)
-    assert s["completed_tasks"] == 1, (s["failures"], s["wait_log"])
+    assert s["completed_tasks"] == 1, (s["failures"], s.get("wait_log"))
     assert not s["deadlock"]
     assert s["clearing_moves"] >= 1, "r2 is moved to a pose that clears r1's goal"
     assert s["waits"] >= 1
@@ -113,7 +113,8 @@ def test_idle_robot_at_park_blocking_a_goal_is_moved(cell, planners):
 
 
 # r2 reaches "above feeder" while r1 stands in the way of its bundle; then r1 wants the
-# feeder: a wait-for cycle, r2 (lower priority, not yet in its bundle) is parked. The bundle
+# feeder: a wait-for cycle, r2 (lower priority, waiting only briefly, so ageing has not
+# lifted it above r1; not yet in its bundle) is parked. The bundle
 # must re-enter through the approach, not run its 8 cm "down" line from the park pose.
 RESUME_JOB = """
 [job]
@@ -123,7 +124,7 @@ id = "a"
 robots = ["r1"]
 subtasks = [
   { type = "RM", label = "beside feeder", goal = { xyz = [-0.22, 0.32, 0.10], rpy_deg = [180, 0, 0] } },
-  { type = "Idle", duration_s = 4.0 },
+  { type = "Idle", duration_s = 2.2 },
   { type = "RM", label = "above feeder", goal = { station = "feeder", offset_z = 0.08 } },
 ]
 [[tasks]]
@@ -150,7 +151,7 @@ def test_interrupted_bundle_reenters_through_its_approach(cell, planners):
     def probe(t, sim_):
         st = sim_.planner._st["r2"]
         req = st.request
-        act = sim_.planner.coordinator.active("r2")
+        act = sim_.planner.coordinator._slots["r2"].active
         now = act is not None and act is req and req.kind == SubtaskType.NRM and req.subtask_index == 2
         if now and not state["was"]:
             i = sim_.names.index("r2")
@@ -162,7 +163,7 @@ def test_interrupted_bundle_reenters_through_its_approach(cell, planners):
     job = parse_job(tomllib.loads(RESUME_JOB), CellInfoView(cell))
     sim = Simulation(cell, job, SimConfig(cache_dir=CACHE, max_time_s=120.0), planners=planners)
     s = sim.run(probe).summary
-    assert s["completed_tasks"] == 2, (s["failures"], s["wait_log"])
+    assert s["completed_tasks"] == 2, (s["failures"], s.get("wait_log"))
     r2 = [e for e in s["timeline"] if e["robot"] == "r2" and e["type"] != "Wait"]
     parks = [k for k, e in enumerate(r2) if e["type"] == "Park"]
     assert parks, "the scenario parks r2 between its approach and its bundle"
@@ -414,3 +415,58 @@ def test_task_planner_give_back_and_disallow(cell):
     assert not tp2.disallow("f1", "r1", "unreachable")
     assert tp2.disallow("f1", "r2", "unreachable")
     assert tp2.state("f1") is TaskState.FAILED and tp2.reason("f1") == "unreachable"
+
+
+# ---------------------------------------------------------------------- standoff monitor
+STANDOFF_JOB = """
+[job]
+name = "standoff"
+[[tasks]]
+id = "a"
+robots = ["r1"]
+subtasks = [ { type = "RM", label = "above camera", goal = { station = "camera_r1", offset_z = 0.08 } } ]
+"""
+
+
+@pytest.mark.slow
+def test_standoff_is_detected_resolved_by_yielding_then_fails_bounded(cell, planners):
+    """No progress towards the RM goal near another robot: the lower-priority robot yields;
+    after ``max_standoff_retries`` the stuck sub-task fails with a reason (no endless hold)."""
+    for p in planners.values():
+        p.robot.set_holding(False)
+    job = parse_job(tomllib.loads(STANDOFF_JOB), CellInfoView(cell))
+    sim = Simulation(cell, job, SimConfig(cache_dir=CACHE), planners=planners)
+    cp = sim.planner
+    m2 = cell.build_robot("r2")
+    from multiflex_core.geometry import rpy_to_matrix
+
+    T = np.eye(4)
+    T[:3, :3] = rpy_to_matrix(np.pi, 0.0, 0.0)
+    T[:3, 3] = [-0.15, 0.0, 0.40]  # r2 leans over into r1's side, right next to r1's home
+    q2 = np.asarray(m2.ik(T, cell.robot("r2").home_q()).q)
+    q1 = cell.robot("r1").home_q()
+    t = 0.0
+    cmds = []
+    r2_moves = []
+    home2 = cell.robot("r2").home_q()
+    dispatched = False
+    while t < 20.0 and not cp.complete:
+        cp.observe("r1", q1, False)  # r1 never makes progress (a reactive standoff) ...
+        cp.observe("r2", q2 if dispatched else home2, False)  # ... once r2 leaned in
+        out = cp.cycle(t)
+        cmds += out
+        dispatched = dispatched or any(c.robot == "r1" and not c.waiting for c in out)
+        for c in out:
+            if c.robot == "r2" and c.park:
+                r2_moves.append((t, c))
+                cp.on_done("r2", c.seq, t + 0.04)  # r2 "arrives" but is still measured at q2
+        t += 0.04
+    s = cp.summary(t)
+    assert any(c.robot == "r1" and not c.waiting and not c.park for c in cmds), "r1's RM was dispatched"
+    assert s["standoffs_detected"] == 3, s
+    assert len(r2_moves) >= 1, "the lower-priority robot yields"
+    assert s["standoffs_unresolved"] == 1 and s["standoffs_resolved"] == 0
+    assert cp.complete and s["failed_tasks"] == 1
+    why = s["failed"][0]["reason"]
+    assert "standoff with 'r2'" in why and "above camera" in why
+    assert 9.0 <= cp.failures[0]["t_s"] <= 10.0, "three standoff periods of 3 s"
