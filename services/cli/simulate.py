@@ -27,6 +27,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--period-ms", type=float, default=None, help="local-planner period (default: the cell's)")
     p.add_argument("--planner-cycle-ms", type=float, default=None, help="planning cycle (default: the cell's)")
     p.add_argument("--max-time", type=float, default=1200.0, help="virtual-time limit [s] (default 1200)")
+    p.add_argument("--arrival-jitter", type=float, default=3.0, help="part arrival jitter [s] (default 3)")
+    p.add_argument("--servo-tau-ms", type=float, default=0.0, help="controller servo lag time constant [ms] (default 0)")
+    p.add_argument(
+        "--faults",
+        default="none",
+        metavar="SPEC",
+        help="timing faults, drawn from --seed: 'delay=P×N,drop=P,miss=P×N,latency=N' (write x for ×): "
+        "a state N periods old with probability P, a dropped state, 1..N missed loop periods, plans "
+        "0..N periods late (default none; `multiflex bench safety` prints the spec of each episode)",
+    )
     p.add_argument("--cache-dir", type=Path, default=None, help="roadmap cache (default: <repo>/.cache/roadmaps)")
     p.add_argument("--out", type=Path, default=None, help="write the summary JSON here (default: stdout)")
     p.add_argument("--timeline", type=Path, default=None, help="write the timeline as CSV here")
@@ -52,7 +62,7 @@ def run(args: argparse.Namespace) -> int:
 
     from multiflex_core.cell import CellInfoView, load_cell
     from multiflex_core.errors import MultiflexError
-    from multiflex_core.sim import SimConfig, Simulation
+    from multiflex_core.sim import FaultConfig, SimConfig, Simulation
     from multiflex_core.tasks import load_job
 
     try:
@@ -69,6 +79,9 @@ def run(args: argparse.Namespace) -> int:
             period_s=None if args.period_ms is None else args.period_ms / 1000.0,
             planner_cycle_s=None if args.planner_cycle_ms is None else args.planner_cycle_ms / 1000.0,
             max_time_s=args.max_time,
+            arrival_jitter_s=args.arrival_jitter,
+            servo_tau_s=args.servo_tau_ms / 1000.0,
+            faults=FaultConfig.parse(args.faults),
             cache_dir=args.cache_dir or default_cache_dir(),
         )
         t0 = time.perf_counter()
