@@ -470,3 +470,77 @@ def test_standoff_is_detected_resolved_by_yielding_then_fails_bounded(cell, plan
     why = s["failed"][0]["reason"]
     assert "standoff with 'r2'" in why and "above camera" in why
     assert 9.0 <= cp.failures[0]["t_s"] <= 10.0, "three standoff periods of 3 s"
+
+
+# ---------------------------------------------------------------------- a three-robot cell
+def _tri_cell_toml() -> str:
+    """The deburring cell plus a third Viper 650 (r3, lowest priority) behind the wheel,
+    facing the feeder; 1500-vertex roadmaps to keep the (cached) build short."""
+    s = CELL.read_text()
+    desc = (ROOT / "deploy" / "robots" / "viper650.toml").as_posix()
+    s = s.replace('name = "deburr"', 'name = "tri_liveness"', 1)
+    s = s.replace('description = "../robots/viper650.toml"', f'description = "{desc}"')
+    r3 = f"""
+[[robots]]
+name = "r3"
+description = "{desc}"
+base_xyz = [0.0, -0.78, 0.0]
+base_rpy_deg = [0, 0, 90]
+home_deg = [0, -138, 208, 0, 110, 0]
+udp_port = 47103
+priority = 0
+"""
+    s = s.replace("# ---- static objects", r3 + "\n# ---- static objects", 1)
+    return s.replace("n_vertices = 3000", "n_vertices = 1500")
+
+
+# r1's goal configuration comes within a few cm of idle r3's shoulder at its park pose;
+# r2 has work of its own at the feeder; r3 has no task at all.
+TRI_JOB = """
+[job]
+name = "tri_idle_blocker"
+[[tasks]]
+id = "reach"
+robots = ["r1"]
+subtasks = [
+  { type = "RM", label = "near r3", goal = { xyz = [-0.22, -0.52, 0.30], rpy_deg = [180, 0, 0] } },
+  { type = "Idle", duration_s = 0.5 },
+  { type = "RM", label = "home", goal = { joints_deg = [0, -138, 208, 0, 110, 0] } },
+]
+[[tasks]]
+id = "feed_1"
+robots = ["r2"]
+subtasks = [
+  { type = "RM", label = "above feeder", goal = { station = "feeder", offset_z = 0.08 } },
+  { type = "Idle", duration_s = 0.5 },
+]
+[[tasks]]
+id = "feed_2"
+robots = ["r2"]
+depends_on = ["feed_1"]
+subtasks = [
+  { type = "RM", label = "above discard", goal = { station = "discard", offset_z = 0.08 } },
+  { type = "Idle", duration_s = 0.5 },
+]
+"""
+
+
+@pytest.mark.slow
+def test_three_robots_idle_robot_at_park_is_moved_and_every_wait_reported(tmp_path):
+    """Seen: an idle robot's shoulder ~5 cm from another robot's goal: a wait for the whole
+    run, 0 deadlocks, 0 waits, an empty timeline."""
+    path = tmp_path / "tri.toml"
+    path.write_text(_tri_cell_toml())
+    tri = load_cell(path)
+    models = {n: tri.build_robot(n) for n in tri.robot_names}
+    pl = build_global_planners(tri, models, CACHE)
+    job = parse_job(tomllib.loads(TRI_JOB), CellInfoView(tri))
+    s = Simulation(tri, job, SimConfig(cache_dir=CACHE, max_time_s=90.0), planners=pl).run().summary
+    assert s["completed_tasks"] == 3, (s["failures"], s.get("wait_log"))
+    assert not s["deadlock"]
+    waits = [w for w in s["wait_log"] if w["robot"] == "r1"]
+    assert waits and "r3" in waits[0]["waiting_for"], s.get("wait_log")
+    assert all(w["end_s"] is not None and w["ended"] for w in s["wait_log"])
+    assert s["clearing_moves"] >= 1
+    assert s["timeline"] and s["waits"] == len(s["wait_log"])
+    assert s["clearance_violations"] == 0
