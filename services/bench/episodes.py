@@ -112,16 +112,17 @@ def draw_faults(rng: np.random.Generator, period_s: float) -> tuple[Any, float]:
     if rng.random() < 0.15:
         return FaultConfig(), 0.0
     k_miss = max(1, int(round(0.012 / period_s)))  # a missed stretch of up to ~12 ms (>= 1 period)
+    # rounded, so the printed replay command (--faults, --servo-tau-ms) gives the same floats
     cfg = FaultConfig(
-        state_delay_prob=float(rng.uniform(0.0, 0.3)),
+        state_delay_prob=round(float(rng.uniform(0.0, 0.3)), 4),
         state_delay_max=int(rng.integers(1, 5)),
-        state_drop_prob=float(rng.uniform(0.0, 0.1)),
-        miss_prob=float(rng.uniform(0.0, 0.03)),
+        state_drop_prob=round(float(rng.uniform(0.0, 0.1)), 4),
+        miss_prob=round(float(rng.uniform(0.0, 0.03)), 4),
         miss_max=int(rng.integers(1, k_miss + 1)) if k_miss > 1 else 1,
         plan_latency_max=int(rng.integers(0, 4)),
     )
-    tau = float(rng.uniform(0.0, min(2.0 * period_s, 0.02))) if rng.random() < 0.5 else 0.0
-    return cfg, round(tau, 5)
+    tau_ms = round(float(rng.uniform(0.0, min(2000.0 * period_s, 20.0))), 3) if rng.random() < 0.5 else 0.0
+    return cfg, tau_ms / 1000.0
 
 
 # --------------------------------------------------------------------------- per-worker cell data
@@ -670,6 +671,7 @@ def generate_job(ctx: CellContext, spec: EpisodeSpec) -> tuple[dict[str, Any], A
         "arrival_jitter_s": round(float(rng.uniform(0.0, 1.0)), 3),
         "max_time_s": round(4.0 + 1.5 * serial, 2),
         "servo_tau_s": tau,
+        "servo_tau_ms": round(tau * 1000.0, 3),
         "faults": fcfg,
     }
     return mapping, job, serial, settings
@@ -739,8 +741,8 @@ def run_job(ctx: CellContext, spec: EpisodeSpec, check: bool = True) -> dict[str
         outcome, why = "completed", ""
     fspec = st["faults"].spec()
     sim_args = (
-        f"--seed {spec.seed} --period-ms {spec.period_ms:g} --max-time {cfg.max_time_s:g} "
-        f"--arrival-jitter {cfg.arrival_jitter_s:g} --servo-tau-ms {1000 * cfg.servo_tau_s:g} --faults {fspec}"
+        f"--seed {spec.seed} --period-ms {spec.period_ms:g} --max-time {cfg.max_time_s!r} "
+        f"--arrival-jitter {cfg.arrival_jitter_s!r} --servo-tau-ms {st['servo_tau_ms']!r} --faults {fspec}"
     )
     res: dict[str, Any] = {
         "id": spec.id,
