@@ -14,22 +14,68 @@ Per period k and robot i (period T):
    constraint): the reference waits for the robot instead of running away from it. In a
    reactive motion ``s`` is also capped by speed and separation: when a robot–robot pair
    closes faster than it could stop before d_eq at ``brake_decel_mps2``, the reference
-   slows by that ratio (two arms closing at full speed could not brake inside the
-   collision barrier, so the reference slows down before the barrier has to act).
+   slows by that ratio, so the reference slows down before the collision rows have to
+   brake (smoother; safety does not rest on it — the braking barrier of step 2 holds the
+   clearance with this slow-down off, see the safety tests).
 2. Collision rows, when the sub-task is reactive (Idle, RM, park): for every closest
-   point pair within ``d_react`` between robot i's capsules and (a) every other robot's
-   capsules (v_r = that robot's point velocity J_j(p)·q̇_j), (b) the static objects
-   (v_r = 0), the paper's constraint
+   point pair between robot i's capsules and (a) every other robot's capsules (v_r = that
+   robot's point velocity J_j(p)·q̇_j), (b) the static objects (v_r = 0) that is within its
+   *activation distance* (below), one row
 
-       d̂ᵀ J(q) q̇[k+1] ≤ d̂ᵀ v_r − α·log((d_react − ‖d‖)/(d_react − d_eq)),
+       d̂ᵀ J(q) q̇[k+1] ≤ d̂ᵀ v_r + A,
+       A = min( max(−α·log((d_react − ‖d‖)/(d_react − d_eq)), c_k − a·T)   [‖d‖ < d_react],
+                B(‖d‖ − d_eq) ),
+       B(e) = a·(−τ + sqrt(τ² + 2e/a)),  τ = T/2 + T_lat,
 
-   with d̂ the unit vector from the robot's point to the object's point, and d̂ᵀv_r taken
+   with d̂ the unit vector from the robot's point to the object's point and d̂ᵀv_r taken
    as min(d̂ᵀv_r, 0): another robot's approach is answered, its retreat is not used as
    credit (both robots react; credit for a retreat that stops would leave the pair
-   closing faster than it can brake). Robot–robot pairs
-   use ``d_react``; static pairs the shorter ``d_react_static`` (a fixture does not move,
-   and a long barrier would make the robot crawl into every station). The ``max_rows``
-   deepest pairs (relative to their d_react) are kept.
+   closing faster than it can brake). The first term is the paper's log barrier (robot–
+   robot pairs use ``d_react``, static pairs the shorter ``d_react_static``), limited so
+   that it never asks for more than ``a·T`` less closing speed than the current one,
+   ``c_k = d̂ᵀ(J q̇[k] − v_r)``; the second is the *braking barrier*: B(e) is the largest
+   closing speed from which the pair still stops before d_eq when it keeps that speed for
+   τ (half a period of discrete stepping plus ``barrier_latency_periods`` of latency) and
+   then decelerates at ``a`` along d̂. The deceleration a row relies on is what the QP's
+   box can give along d̂, with a margin: ``a = min(a_max, β·Σ_j |d̂ᵀJ_j|·q̈_max,j)`` for
+   this robot (``a_max = barrier_decel_mps2``, ``β = barrier_brake_fraction``), plus the
+   same for the other robot when its rows are on (it brakes as well). The ``max_rows``
+   most urgent pairs (smallest time to d_eq at their closing speed) are kept.
+
+   *Activation.* A pair gets a row when ‖d‖ < d_act = max(d_react_x, d_eq + c·τ +
+   c²/(2·a_max)), with c the pair's closing speed measured as the distance rate over the
+   last period plus what it can gain until the next command acts (1.5 periods at the
+   bound Σ_j lever_j·q̈_max,j on any point's acceleration, for both robots; the speed
+   bound Σ_j lever_j·|q̇_j| when there is no previous distance). Beyond d_react, a pair whose
+   closing speed cannot exceed B next period even at full joint acceleration cannot bind
+   and is dropped before the QP, so free motion keeps the closed-form (``NO_ROWS``) QP.
+
+   *Clearance guarantee* (``deploy/safety.md``). Assumptions: (A1) the controller executes
+   the command stream within the model's joint velocity and acceleration limits, with at
+   most one period of latency (the lockstep plant is dead-beat: the measured position of
+   period k+1 is the command of period k); (A2) the capsules enclose the robot and the
+   part it holds, and static objects are modelled as capsules, spheres or boxes enclosing
+   the fixture; (A3) robot–robot: both robots run with collision rows on (a non-reactive
+   motion of the other robot is protected by its Motion Coordinator reservation, not by
+   these rows); (A4) the joints are not at a position or braking-distance limit in the
+   direction that would slow the pair (the box then gives less than a), and at most
+   ``max_rows`` pairs are urgent at once. Under these, a robot that starts with every
+   distance ≥ d_eq at rest stays on or below the braking curve: each period needs at most
+   a·T less closing speed, which the box gives along d̂, and a row that falls above the
+   curve (changing J and d̂ along the motion, which a one-step linearisation does not see)
+   is relaxed to ask for ``a_max/β`` of deceleration, more than the curve needs, so it
+   gets back under it. The distance to every object therefore stays ≥ d_eq − μ, with μ
+   covering the linearisation error of one period; the adversarial tests
+   (``tests/core/test_local_planner_safety.py``) check it at 1, 4 and 16 ms, with the QP
+   feasible throughout (``_relax_rows`` keeps it feasible by construction).
+
+   *Oscillation* (``counters()["oscillations"]``): a reactive motion whose distance to
+   its goal (∞-norm) rises by more than ``oscillation_rad`` above its last local minimum
+   is pushed back; ``oscillation_pushbacks`` push-backs within ``oscillation_window_s``
+   without progress (the distance shrinking by ``progress_rad`` below its last progress
+   mark) is an oscillation episode, and each of its push-backs is counted. The output's
+   ``rows_active`` (a collision row binds the command) and ``no_progress_s`` (time since
+   the last progress) are the per-robot standoff signal for the planning side.
 3. Trajectory optimization (:mod:`multiflex_core.local_qp`): the one-step QP gives
    q̇[k+1]; the command is ``q[k+1] = q[k] + q̇[k+1]·T``.
 

@@ -181,3 +181,72 @@ def test_random_straight_references_at_full_speed_keep_clearance(cell):
         worst.append((min(sep, clr), case, period_ms, fb))
     bad = [w for w in worst if w[0] < 0.04 - 0.005 or w[3]]
     assert not bad, f"(distance, case, period_ms, fallbacks) below d_eq - mu or falling back: {bad}"
+
+
+def test_standoff_counts_oscillations_and_reports_no_progress(cell):
+    """A constructed standoff: r1's goal (above the wheel) lies on r2's path, which sweeps
+    back and forth through it (non-reactive, so r2 does not give way). r1 is pushed back
+    from its goal again and again without progress: that is an oscillation, unlike the
+    single yield of ordinary interaction. The per-robot outputs show the standoff: collision
+    rows active and a growing time without progress."""
+    lp, robots, plants, params, cfg, mon = _setup(cell, statics=False)
+    g1 = _ik(cell, robots[0], "wheel", 0.10, plants[0].q)
+    ends = [_ik(cell, robots[1], "wheel", 0.10, plants[1].q, dy=dy) for dy in (0.10, -0.10)]
+    lp.set_plan(0, 1, np.vstack([plants[0].q, g1]), reactive=True)
+    n = len(plants)
+    inp = LocalPlannerInput.zeros(n)
+    out = LocalPlannerOutput.zeros(n)
+    no_progress, active = 0.0, 0
+    t, seq, leg = 0.0, 10, 1.0
+    for k in range(int(8.0 / cfg.period_s)):
+        if t >= (seq - 10) * leg:  # a new sweep leg every second
+            lp.set_plan(1, seq, np.vstack([lp.q[1], ends[seq % 2]]), reactive=False)
+            seq += 1
+        inp.t = t
+        for i in range(n):
+            inp.q[i] = plants[i].q
+            inp.dq[i] = plants[i].dq
+        lp.update(inp, out)
+        for i in range(n):
+            step(plants[i], out.q_cmd[i], cfg.period_s, params[i])
+        assert out.done_seq[0] == 0, "r1 cannot reach a goal that r2 keeps sweeping through"
+        no_progress = max(no_progress, float(out.no_progress_s[0]))
+        active += int(out.rows_active[0])
+        t += cfg.period_s
+    assert lp.counters()["oscillations"] >= 2
+    assert no_progress > 1.0
+    assert active > 0.5 * k
+
+
+def test_a_single_push_back_is_not_an_oscillation(cell):
+    """Ordinary interaction — one robot yields once, then goes on — is not counted; a second
+    push-back without progress makes it an oscillation episode (both push-backs count)."""
+    lp, robots, plants, params, cfg, mon = _setup(cell, statics=False)
+    q0 = plants[0].q.copy()
+    goal = q0.copy()
+    goal[0] += 0.6
+    lp.set_plan(0, 1, np.vstack([q0, goal]), reactive=True)
+    inp = LocalPlannerInput.zeros(2)
+    out = LocalPlannerOutput.zeros(2)
+
+    def run(steps, t0):
+        for k in range(steps):
+            inp.t = t0 + k * cfg.period_s
+            for i in range(2):
+                inp.q[i] = plants[i].q
+                inp.dq[i] = plants[i].dq
+            lp.update(inp, out)
+            for i in range(2):
+                step(plants[i], out.q_cmd[i], cfg.period_s, params[i])
+        return t0 + steps * cfg.period_s
+
+    t = run(100, 0.0)
+    lp.q[0] = q0  # pushed back once (as a stronger reactive constraint would)
+    lp.dq[0] = 0.0
+    t = run(60, t)
+    assert lp.counters()["oscillations"] == 0
+    assert out.no_progress_s[0] > 0.0
+    lp.q[0] = q0  # and again, without having made progress in between
+    lp.dq[0] = 0.0
+    run(60, t)
+    assert lp.counters()["oscillations"] == 2
