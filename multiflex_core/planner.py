@@ -408,6 +408,21 @@ class CellPlanner:
         except ResolveError as exc:
             self._fail(robot, cur.task_id, cur.index, str(exc), t)
             return
+        if req.kind == SubtaskType.RM and req.q_goal is not None and not req.reentry:
+            # an RM approach may not end inside the static clearance band (an NRM may touch)
+            d, obst = self._static_distance(robot, np.asarray(req.q_goal, dtype=float))
+            if d < self._goal_clearance():
+                label = req.tag or "RM"
+                self._fail(
+                    robot,
+                    cur.task_id,
+                    cur.index,
+                    f"task '{cur.task_id}' sub-task {cur.index + 1} ('{label}') on robot "
+                    f"'{robot}': the goal is {d:.3f} m from '{obst}' (an RM goal needs >= "
+                    f"{self._goal_clearance():.3f} m, d_eq)",
+                    t,
+                )
+                return
         st.request = req
         st.seq = 0
         self.coordinator.request(req)
@@ -453,11 +468,7 @@ class CellPlanner:
         self._checked = True
         tp = self.task_planner
         res = Resolver(self.models, self._station_pose, self.cfg.resolver)
-        clear_m = (
-            self.cfg.goal_clearance_m
-            if self.cfg.goal_clearance_m is not None
-            else self.cfg.coordinator.body_inflate_m
-        )
+        clear_m = self._goal_clearance()
         swept = swept_fn(self.coordinator.grid)
         half = 0.5 * self.cfg.coordinator.inflate_m
         park_body = {
@@ -550,6 +561,10 @@ class CellPlanner:
             )
         self._check_complete(t)
         return out
+
+    def _goal_clearance(self) -> float:
+        g = self.cfg.goal_clearance_m
+        return float(g if g is not None else self.cfg.coordinator.body_inflate_m)
 
     def _static_distance(self, robot: str, q: NDArray[np.float64]) -> tuple[float, str]:
         """Smallest distance [m] of the robot's moving capsules at ``q`` to a static object of
