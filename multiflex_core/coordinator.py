@@ -281,6 +281,7 @@ class _Slot:
     resume_req: MotionRequest | None = None  # the request a re-entry RM leads to
     move_reason: str = ""  # why the current park / clearing move was sent
     displaced: bool = False  # held or moved since its pending request was queued
+    clear_retry_t: float = -1.0  # no clearing-pose search before this time (after a failed one)
 
 
 class MotionCoordinator:
@@ -331,6 +332,7 @@ class MotionCoordinator:
         self._wait_graph_age: dict[tuple[str, ...], int] = {}
         self._now = 0.0
         self._yields: list[tuple[str, str]] = []
+        self._unresolvable: dict[tuple[str, ...], int] = {}
         # statistics
         self.stats: dict[str, Any] = {
             "cycles": 0,
@@ -773,7 +775,21 @@ class MotionCoordinator:
                 waiters = [self._slots[n] for n in cyc if victim.name in graph[n]]
                 if self._clear_for(victim, waiters, rep, reason="deadlock"):
                     self.stats["deadlocks_resolved"] += 1
+                    self._unresolvable.pop(key, None)
                     break
+            else:
+                # nobody can get out of the way: after max_resolutions such detections the
+                # lowest-priority waiting member gives its request up (rung 2/3)
+                n = self._unresolvable.get(key, 0) + 1
+                self._unresolvable[key] = n
+                if n >= self.cfg.max_resolutions and candidates:
+                    self._unresolvable.pop(key, None)
+                    v = candidates[0]
+                    if v.waiting is not None and v.pending is not None:
+                        self._escalate(
+                            v, rep, f"deadlock with {', '.join(x for x in cyc if x != v.name)}: "
+                            f"no robot of the cycle can move out of the way",
+                        )
         for key in list(self._wait_graph_age):
             if key not in seen_now:
                 del self._wait_graph_age[key]
@@ -870,9 +886,12 @@ class MotionCoordinator:
             if self._park(o, rep, reason=reason):
                 self._note_resolution(o, waiters, rep, f"parked {o.name}")
                 return True
+        if self._now < o.clear_retry_t:
+            return False
         path = self._clearing_path(o, keep)
         if path is None:
             self.stats["refused_resolutions"] += 1
+            o.clear_retry_t = self._now + 1.0  # the search is not cheap: back off
             return False
         self._send_move(o, rep, path, f"{reason}: clear for {names}")
         self.stats["clearing_moves"] += 1

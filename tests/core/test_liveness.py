@@ -544,3 +544,26 @@ def test_three_robots_idle_robot_at_park_is_moved_and_every_wait_reported(tmp_pa
     assert s["clearing_moves"] >= 1
     assert s["timeline"] and s["waits"] == len(s["wait_log"])
     assert s["clearance_violations"] == 0
+
+
+def test_unresolvable_deadlock_escalates_the_lowest_priority_robot():
+    """Both goals lie at the other robot's park pose and neither robot has anywhere to go:
+    the old resolver 'parked' b (already parked) for ever; now b's request is taken off
+    (hand-off / fail) after max_resolutions detections, and a goes."""
+    mc = _make(max_resolutions=3)
+    mc.request(_rm("a", _q(0.6), task="ta"))
+    mc.request(_rm("b", _q(-0.6), task="tb"))
+    handoffs, parks = [], []
+    for k in range(40):
+        rep = mc.cycle(t=0.04 * k)
+        handoffs += rep.handoffs
+        parks += rep.parked
+        if handoffs:
+            break
+    assert not parks, "parking a parked robot is not a resolution"
+    assert handoffs and handoffs[0][:2] == ("b", "tb")
+    assert "no robot of the cycle can move" in handoffs[0][3]
+    assert mc.stats["deadlocks"] == 3 and mc.stats["deadlocks_resolved"] == 0
+    mc.observe("b", _q(0.9, 0.5))  # b is taken elsewhere (another task / operator)
+    rep = mc.cycle(t=2.0)
+    assert [c.robot for c in rep.commands if not c.waiting] == ["a"]
