@@ -567,3 +567,44 @@ def test_unresolvable_deadlock_escalates_the_lowest_priority_robot():
     mc.observe("b", _q(0.9, 0.5))  # b is taken elsewhere (another task / operator)
     rep = mc.cycle(t=2.0)
     assert [c.robot for c in rep.commands if not c.waiting] == ["a"]
+
+
+HANDOFF_JOB = """
+[job]
+name = "handoff"
+[[tasks]]
+id = "busy"
+robots = ["r1"]
+subtasks = [
+  { type = "RM", label = "above feeder", goal = { station = "feeder", offset_z = 0.08 } },
+  { type = "Idle", duration_s = 5.0 },
+]
+[[tasks]]
+id = "f0"
+robots = ["r2", "r1"]
+subtasks = [
+  { type = "RM", label = "above feeder", goal = { station = "feeder", offset_z = 0.08 } },
+  { type = "Idle", duration_s = 0.3 },
+]
+"""
+
+
+@pytest.mark.slow
+def test_wait_timeout_hands_the_task_to_another_allowed_robot(cell, planners):
+    from dataclasses import replace
+
+    for p in planners.values():
+        p.robot.set_holding(False)
+    job = parse_job(tomllib.loads(HANDOFF_JOB), CellInfoView(cell))
+    sim = Simulation(cell, job, SimConfig(cache_dir=CACHE, max_time_s=60.0), planners=planners)
+    co = sim.planner.coordinator
+    co.cfg = replace(co.cfg, wait_timeout_s=1.0)
+    s = sim.run().summary
+    assert s["completed_tasks"] == 2, (s["failures"], s["wait_log"])
+    assert s["escalations"] == 1 and len(s["handoffs"]) == 1
+    h = s["handoffs"][0]
+    assert h["robot"] == "r2" and h["task"] == "f0" and "waited" in h["reason"]
+    assert sim.planner.task_planner.robot_of("f0") == "r1"
+    w = [w for w in s["wait_log"] if w["robot"] == "r2"][0]
+    assert w["ended"].startswith("timed out") and "given back" in w["ended"]
+    assert s["per_robot"]["r1"]["tasks_done"] == 2 and s["per_robot"]["r2"]["tasks_done"] == 0
