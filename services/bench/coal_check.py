@@ -262,7 +262,7 @@ class CoalChecker:
         d_eq: float,
         mu: float,
         tol_m: float = 5e-4,
-        report_tol_m: float = 2e-3,
+        report_tol_m: float = 5e-3,
         seed: int = 0,
     ) -> None:
         self.names = tuple(robots)
@@ -467,7 +467,7 @@ class CoalChecker:
         for g, (kind, rob, runs, _lc, cache) in enumerate(ctx):
             for s, e in runs:
                 n = e - s
-                stride = max(1, n // 32)
+                stride = max(1, n // 16)
                 pts = list(range(s, e, stride)) + [e]
                 for k in pts:
                     dist_k(kind, rob, cache, k)

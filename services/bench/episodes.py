@@ -52,7 +52,7 @@ REF_DURATION_S = {1.0: (0.2, 0.35), 4.0: (0.5, 0.9), 16.0: (1.5, 2.5)}
 #: tasks of a generated job per period (a 1 ms job episode is one reactive-motion task:
 #: 1 ms costs 16x the wall time of 16 ms per virtual second)
 JOB_TASKS = {1.0: (1, 1), 4.0: (1, 2), 16.0: (1, 3)}
-STALL_S = 6.0  #: no task or sub-task changed state for this long: stalled [s]
+STALL_S = 4.0  #: no task or sub-task changed state for this long: stalled [s]
 
 
 # --------------------------------------------------------------------------- identity
@@ -669,7 +669,7 @@ def generate_job(ctx: CellContext, spec: EpisodeSpec) -> tuple[dict[str, Any], A
     settings = {
         "period_s": T,
         "arrival_jitter_s": round(float(rng.uniform(0.0, 1.0)), 3),
-        "max_time_s": round(4.0 + 1.5 * serial, 2),
+        "max_time_s": round(3.0 + 1.5 * serial, 2),
         "servo_tau_s": tau,
         "servo_tau_ms": round(tau * 1000.0, 3),
         "faults": fcfg,

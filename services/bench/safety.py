@@ -175,7 +175,14 @@ def run_campaign(
     cache_dir: Path | None = None,
     out_dir: Path | None = None,
     progress: bool = True,
+    max_wall_s: float | None = None,
 ) -> dict[str, Any]:
+    """Run the campaign; returns :func:`aggregate`'s figures.
+
+    ``max_wall_s``: stop after this much wall time and report the episodes that finished
+    (``partial`` is then true). Every finished episode is also appended to
+    ``out_dir/episodes.jsonl``.
+    """
     cache = Path(cache_dir or ROOT / ".cache" / "roadmaps")
     out_dir = Path(out_dir or ROOT / ".cache" / "campaign")
     specs = campaign_specs(n_safety, n_liveness, seed0)
@@ -183,10 +190,14 @@ def run_campaign(
     specs.sort(key=lambda s: (s.seed % 7, s.kind, s.cell, s.period_ms, s.seed))
     t0 = time.perf_counter()
     results: list[dict[str, Any]] = []
-    tally = defaultdict(int)
+    tally: dict[str, int] = defaultdict(int)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    log = (out_dir / "episodes.jsonl").open("w")
 
     def note(r: dict[str, Any]) -> None:
         results.append(r)
+        log.write(json.dumps({k: v for k, v in r.items() if k != "job"}, default=str) + "\n")
+        log.flush()
         mon, coal = _violations(r)
         tally["mon"] += mon > 0
         tally["coal"] += coal > 0
@@ -203,20 +214,36 @@ def run_campaign(
             )
             sys.stderr.flush()
 
+    partial = False
     if workers <= 1:
         _init(str(cache))
         for s in specs:
+            if max_wall_s is not None and time.perf_counter() - t0 > max_wall_s:
+                partial = True
+                break
             note(_work(s.id))
     else:
         with ProcessPoolExecutor(max_workers=workers, initializer=_init, initargs=(str(cache),)) as ex:
             futs = [ex.submit(_work, s.id) for s in specs]
-            for f in as_completed(futs):
-                note(f.result())
+            try:
+                for f in as_completed(futs, timeout=max_wall_s):
+                    note(f.result())
+            except TimeoutError:
+                partial = True
+                for f in futs:
+                    f.cancel()
+                seen = {r["id"] for r in results}
+                for f in futs:  # episodes that ended meanwhile; the rest never start
+                    if f.done() and not f.cancelled() and f.result()["id"] not in seen:
+                        note(f.result())
+    log.close()
     if progress:
         sys.stderr.write("\n")
     results.sort(key=lambda r: (r["kind"], r["cell"], r["period_ms"], r["seed"]))
     agg = aggregate(results, time.perf_counter() - t0)
     agg["seed0"] = seed0
+    agg["partial"] = partial
+    agg["requested"] = {"safety": n_safety, "liveness": n_liveness}
     return agg
 
 
@@ -232,9 +259,13 @@ def print_table(a: dict[str, Any], out: Any = sys.stdout) -> None:
             f"{b['episode_wall_s_mean']:6.2f}"
         )
 
+    part = ""
+    if a.get("partial"):
+        req = a.get("requested", {})
+        part = f" (PARTIAL: stopped by --max-wall; requested {req.get('safety')} + {req.get('liveness')})"
     print(
         f"safety / liveness campaign: {a['safety_episodes']} safety + {a['liveness_episodes']} liveness episodes "
-        f"in {a['wall_s']:.0f} s wall",
+        f"in {a['wall_s']:.0f} s wall{part}",
         file=out,
     )
     print(
@@ -281,7 +312,8 @@ def main(args: Any) -> int:
         print(json.dumps(r, indent=2, default=str))
         return 1 if is_failing(r) else 0
     a = run_campaign(
-        args.episodes, args.liveness, args.workers, args.seed, args.cache_dir, args.out_dir, progress=True
+        args.episodes, args.liveness, args.workers, args.seed, args.cache_dir, args.out_dir,
+        progress=True, max_wall_s=args.max_wall,
     )
     if args.json:
         print(json.dumps(a, default=str))

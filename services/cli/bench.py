@@ -38,6 +38,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         s.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1),
                        help="worker processes (default: 2)")
         s.add_argument("--seed", type=int, default=0, help="first episode seed (default 0)")
+        s.add_argument("--max-wall", type=float, default=None, metavar="S",
+                       help="stop after S seconds of wall time and report the finished episodes (partial)")
         s.add_argument("--replay", default=None, metavar="EPISODE",
                        help="run one episode again (e.g. ref-tri-4ms-17, job-quad-16ms-3) and print its record")
         s.add_argument("--cache-dir", type=Path, default=_ROOT / ".cache" / "roadmaps")

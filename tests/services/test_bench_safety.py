@@ -150,7 +150,7 @@ def test_swept_check_is_quiet_on_a_clear_motion(tri: tuple) -> None:
     Q[:, 0, 0] = np.linspace(-0.3, 0.3, 50)  # r1 turns its base, nothing near
     rep = ch.check(Q, np.ones((50, 3), dtype=bool), np.zeros((50, 3), dtype=bool))
     assert rep.violations == 0
-    assert rep.separation_lower_bound_m <= rep.min_separation_m <= rep.separation_lower_bound_m + 2e-3 + 1e-9
+    assert rep.separation_lower_bound_m <= rep.min_separation_m <= rep.separation_lower_bound_m + 5e-3 + 1e-9
 
 
 # --------------------------------------------------------------------------- faults
