@@ -204,7 +204,9 @@ class CycleReport:
     deadlocks: list[tuple[str, ...]] = field(default_factory=list)
     parked: list[str] = field(default_factory=list)
     park_reasons: list[str] = field(default_factory=list)
-    failed: list[tuple[str, str, int, str]] = field(default_factory=list)  # robot, task, idx, reason
+    failed: list[tuple[str, str, int, str]] = field(
+        default_factory=list
+    )  # robot, task, idx, reason
     # requests taken off a robot by the escalation ladder (rung 2/3): robot, task, idx, reason
     handoffs: list[tuple[str, str, int, str]] = field(default_factory=list)
     # conflict resolutions: (waiting robot, moved robot, what was done)
@@ -667,7 +669,9 @@ class MotionCoordinator:
         occ &= ~s.body_plain  # a robot may always back out of where it is
         return occ
 
-    def _plan_rm(self, s: _Slot, req: MotionRequest, rep: CycleReport) -> NDArray[np.float64] | None:
+    def _plan_rm(
+        self, s: _Slot, req: MotionRequest, rep: CycleReport
+    ) -> NDArray[np.float64] | None:
         from .roadmap import PlanStatus
 
         assert req.q_goal is not None
@@ -676,15 +680,22 @@ class MotionCoordinator:
         self.stats["plans"] += 1
         if res.status == PlanStatus.OK:
             return np.asarray(res.path, dtype=float)
-        if res.status in (PlanStatus.GOAL_IN_COLLISION, PlanStatus.INVALID_INPUT) and not self._goal_blocked_by_robot(s, req, occ):
+        if res.status in (
+            PlanStatus.GOAL_IN_COLLISION,
+            PlanStatus.INVALID_INPUT,
+        ) and not self._goal_blocked_by_robot(s, req, occ):
             # a static collision or a bad goal: the job cannot be done this way
-            rep.failed.append((s.name, req.task_id, req.subtask_index, f"global planner: {res.status.name}"))
+            rep.failed.append(
+                (s.name, req.task_id, req.subtask_index, f"global planner: {res.status.name}")
+            )
             s.pending = None
             s.pending_volume = None
             s.waiting = None
             return None
         self.stats["no_path"] += 1
-        blockers = [o.name for o in self._slots.values() if o is not s and o.reservation is not None]
+        blockers = [
+            o.name for o in self._slots.values() if o is not s and o.reservation is not None
+        ]
         if not blockers:
             blockers = [o.name for o in self._slots.values() if o is not s]
         self._wait(s, rep, WaitReason.NO_PATH, blockers)
@@ -702,7 +713,12 @@ class MotionCoordinator:
         return s.q[None, :].copy()
 
     def _dispatch(
-        self, s: _Slot, rep: CycleReport, req: MotionRequest, path: NDArray[np.float64], keep_reservation: bool
+        self,
+        s: _Slot,
+        rep: CycleReport,
+        req: MotionRequest,
+        path: NDArray[np.float64],
+        keep_reservation: bool,
     ) -> None:
         seq = self._next_seq()
         s.active = req
@@ -751,7 +767,9 @@ class MotionCoordinator:
     # ------------------------------------------------------------------ deadlock / ladder
     def _resolve_deadlocks(self, rep: CycleReport) -> None:
         graph = {
-            n: [w for w in s.waiting.waiting_for if w in self._slots] if s.waiting is not None else []
+            n: [w for w in s.waiting.waiting_for if w in self._slots]
+            if s.waiting is not None
+            else []
             for n, s in self._slots.items()
         }
         seen_now: set[tuple[str, ...]] = set()
@@ -787,7 +805,9 @@ class MotionCoordinator:
                     v = candidates[0]
                     if v.waiting is not None and v.pending is not None:
                         self._escalate(
-                            v, rep, f"deadlock with {', '.join(x for x in cyc if x != v.name)}: "
+                            v,
+                            rep,
+                            f"deadlock with {', '.join(x for x in cyc if x != v.name)}: "
                             f"no robot of the cycle can move out of the way",
                         )
         for key in list(self._wait_graph_age):
@@ -799,7 +819,13 @@ class MotionCoordinator:
                 continue
             for w in s.waiting.waiting_for:
                 o = self._slots.get(w)
-                if o is None or o.pending is not None or o.active is not None or o.parking or o.in_bundle:
+                if (
+                    o is None
+                    or o.pending is not None
+                    or o.active is not None
+                    or o.parking
+                    or o.in_bundle
+                ):
                     continue
                 self._clear_for(o, [s], rep, reason="blocking")
         # the ladder's upper rungs: repeated resolutions or a Wait that lasts too long
@@ -808,7 +834,10 @@ class MotionCoordinator:
                 continue
             waited = self._now - s.wait_t0
             why = ""
-            if s.resolutions >= self.cfg.max_resolutions and s.wait_cycles >= self.cfg.deadlock_after_cycles:
+            if (
+                s.resolutions >= self.cfg.max_resolutions
+                and s.wait_cycles >= self.cfg.deadlock_after_cycles
+            ):
                 why = f"conflict with {', '.join(s.waiting.waiting_for)} persists after {s.resolutions} resolutions"
             elif self.cfg.wait_timeout_s > 0.0 and waited >= self.cfg.wait_timeout_s:
                 why = f"waited {waited:.1f} s ({s.waiting.reason.value}) for {', '.join(s.waiting.waiting_for)}"
@@ -835,11 +864,12 @@ class MotionCoordinator:
         a planner without a roadmap counts as yes)."""
         s = self._slots[robot]
         rm = getattr(s.planner, "roadmap", None)
-        if getattr(rm, "q", None) is None:
+        Q = getattr(rm, "q", None)
+        if Q is None:
             return True
         half = 0.5 * self.cfg.inflate_m
         for i in self._clearing_candidates(s, keep)[: self.cfg.clearing_candidates]:
-            if not np.any(self._volume(s, np.asarray(rm.q[int(i)], dtype=float), half) & keep):
+            if not np.any(self._volume(s, np.asarray(Q[int(i)], dtype=np.float64), half) & keep):
                 return True
         return False
 
@@ -912,7 +942,9 @@ class MotionCoordinator:
         keep |= x.body
         return self._clear_for(y, [], rep, reason=f"standoff with {x.name}", keep=keep)
 
-    def _note_resolution(self, o: _Slot, waiters: Sequence[_Slot], rep: CycleReport, what: str) -> None:
+    def _note_resolution(
+        self, o: _Slot, waiters: Sequence[_Slot], rep: CycleReport, what: str
+    ) -> None:
         for w in waiters:
             w.resolutions += 1
             rep.resolutions.append((w.name, o.name, what))
@@ -1014,7 +1046,9 @@ class MotionCoordinator:
         self.stats["parks"] += 1
         return True
 
-    def _send_move(self, s: _Slot, rep: CycleReport, path: NDArray[np.float64], reason: str) -> None:
+    def _send_move(
+        self, s: _Slot, rep: CycleReport, path: NDArray[np.float64], reason: str
+    ) -> None:
         """A reactive retreat (park or clearing pose); an RM in progress goes back to pending."""
         if s.active is not None:
             s.pending = s.active

@@ -107,7 +107,7 @@ class PlannerConfig:
     idle_park_s: float = 0.5
     mode: str = "multiflex"
     priority_rule: str = PriorityRule.FIXED.value
-    liveness_factor: float = 4.0
+    liveness_factor: float = 3.0
     liveness_slack_s: float = 60.0
     liveness_bound_s: float | None = None
     goal_clearance_m: float | None = None
@@ -324,7 +324,7 @@ class CellPlanner:
                 for x in w.waiting_for:
                     if x not in st.wait_log["waiting_for"]:
                         st.wait_log["waiting_for"].append(x)
-        for waiter, mover, what in rep.resolutions:
+        for waiter, _mover, what in rep.resolutions:
             wl = self._st[waiter].wait_log
             if wl is not None:
                 wl["resolutions"].append(f"{what} at {t:.2f} s")
@@ -360,7 +360,9 @@ class CellPlanner:
             elif not c.waiting:
                 act = self.coordinator.active(c.robot)
                 reentry = act is not None and act.reentry
-                self._close_wait(c.robot, t, "dispatched (re-entry RM first)" if reentry else "dispatched")
+                self._close_wait(
+                    c.robot, t, "dispatched (re-entry RM first)" if reentry else "dispatched"
+                )
                 st.seq = c.seq
                 req = st.request
                 kind = SubtaskType(int(c.kind))
@@ -370,7 +372,11 @@ class CellPlanner:
                     c.subtask_index,
                     kind.label,
                     t,
-                    label=(act.tag if reentry and act is not None else (req.tag if req is not None else "")),
+                    label=(
+                        act.tag
+                        if reentry and act is not None
+                        else (req.tag if req is not None else "")
+                    ),
                     bundle=req.bundle if req is not None and not reentry else "",
                     detail="re-entry (resumption rule)" if reentry else "",
                 )
@@ -472,7 +478,9 @@ class CellPlanner:
         swept = swept_fn(self.coordinator.grid)
         half = 0.5 * self.cfg.coordinator.inflate_m
         park_body = {
-            r: _mask(self.coordinator.grid.n_voxels, swept(self.models[r], self.park[r][None, :], half))
+            r: _mask(
+                self.coordinator.grid.n_voxels, swept(self.models[r], self.park[r][None, :], half)
+            )
             for r in self.robot_names
         }
         clearable: dict[tuple[str, bytes], bool] = {}
@@ -529,7 +537,9 @@ class CellPlanner:
                         q = qg
                     elif req.kind == SubtaskType.NRM and req.path is not None:
                         total += (
-                            plan_lspb(req.path, m.dq_max, m.ddq_max, speed_scale=req.speed_scale).duration
+                            plan_lspb(
+                                req.path, m.dq_max, m.ddq_max, speed_scale=req.speed_scale
+                            ).duration
                             + req.duration_s
                         )
                         q = np.asarray(req.path[-1], dtype=float)
@@ -546,7 +556,13 @@ class CellPlanner:
                     tp.disallow(task.id, robot, full, t)
                     if tp.state(task.id).terminal:
                         self.failures.append(
-                            {"robot": robot, "task": task.id, "subtask": -1, "reason": full, "t_s": t}
+                            {
+                                "robot": robot,
+                                "task": task.id,
+                                "subtask": -1,
+                                "reason": full,
+                                "t_s": t,
+                            }
                         )
                         break
                 else:
@@ -624,7 +640,9 @@ class CellPlanner:
         if not reversible:
             self._fail(robot, task_id, idx, f"{why}; no other robot can take it over", t)
             return
-        self.handoffs.append({"robot": robot, "task": task_id, "subtask": idx, "reason": why, "t_s": t})
+        self.handoffs.append(
+            {"robot": robot, "task": task_id, "subtask": idx, "reason": why, "t_s": t}
+        )
         self._note(f"{robot}: task {task_id} given back ({why})")
         self.coordinator.abort(robot)
         self.resolver.forget(robot)
@@ -752,12 +770,15 @@ class CellPlanner:
                 "type": SubtaskType(int(st.request.kind)).label if st.request else "",
                 "waiting": w is not None,
                 "wait_reason": w.reason.value if w else "",
+                "waiting_for": list(w.waiting_for) if w else [],
+                "wait_since_s": st.wait_log["start_s"] if st.wait_log is not None else None,
                 "holding": bool(getattr(self.models[r], "holding", False)),
             }
         return {
             "tasks": {tid: s.name for tid, s in tp.states().items()},
             "robots": robots,
             "complete": self.complete,
+            "liveness_bound_s": self.liveness_bound_s,
         }
 
     def summary(self, t_end: float) -> dict[str, Any]:
@@ -778,11 +799,15 @@ class CellPlanner:
             }
         for r in self.robot_names:
             work = sum(
-                e.end_s - e.start_s for e in tl if e.robot == r and e.type in ("RM", "NRM", "NMA", "Idle")
+                e.end_s - e.start_s
+                for e in tl
+                if e.robot == r and e.type in ("RM", "NRM", "NMA", "Idle")
             )
-            per_robot[r]["utilisation"] = round(work / t_span, 4) if (t_span := float(
-                self.t_complete if self.t_complete is not None else t_end
-            )) > 0 else 0.0
+            per_robot[r]["utilisation"] = (
+                round(work / t_span, 4)
+                if (t_span := float(self.t_complete if self.t_complete is not None else t_end)) > 0
+                else 0.0
+            )
         # the Wait log, open Waits closed at the end
         log = list(self.wait_log)
         for r in self.robot_names:
@@ -801,7 +826,9 @@ class CellPlanner:
             for w in log if w["ended"] == "open at end"
         ]  # fmt: skip
         tl = sorted(tl + open_tl, key=lambda e: (e.start_s, e.robot))
-        unresolved = self.standoffs["unresolved"] + sum(1 for st in self._st.values() if st.so_pending)
+        unresolved = self.standoffs["unresolved"] + sum(
+            1 for st in self._st.values() if st.so_pending
+        )
         return {
             "completed_tasks": int(tp.done),
             "total_tasks": int(tp.total),
@@ -813,7 +840,8 @@ class CellPlanner:
                 float(self.t_complete if self.t_complete is not None else t_end), 4
             ),
             "waits": len(log),
-            "wait_log": log,
+            "wait_log": log[:_MAX_WAIT_LOG],  # the first ones; counts stay exact
+            "wait_log_truncated": len(log) > _MAX_WAIT_LOG,
             "deadlocks_detected": int(cs["deadlocks"]),
             "deadlocks_resolved": int(cs["deadlocks_resolved"]),
             "escalations": int(cs["escalations"]),
@@ -834,6 +862,9 @@ class CellPlanner:
             "per_robot": per_robot,
             "timeline": [e.to_dict() for e in tl],
         }
+
+
+_MAX_WAIT_LOG = 2000  # wait-log records in a summary (it travels as one message)
 
 
 def _mask(n: int, idx: NDArray[np.int64]) -> NDArray[np.bool_]:

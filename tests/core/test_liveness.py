@@ -14,7 +14,12 @@ import numpy as np
 import pytest
 
 from multiflex_core.cell import CellInfoView, load_cell
-from multiflex_core.coordinator import CoordinatorConfig, MotionCoordinator, MotionRequest, WaitReason
+from multiflex_core.coordinator import (
+    CoordinatorConfig,
+    MotionCoordinator,
+    MotionRequest,
+    WaitReason,
+)
 from multiflex_core.sim import SimConfig, Simulation, build_global_planners
 from multiflex_core.task_planner import TaskPlanner, TaskState
 from multiflex_core.tasks import SubtaskType, parse_job
@@ -152,7 +157,12 @@ def test_interrupted_bundle_reenters_through_its_approach(cell, planners):
         st = sim_.planner._st["r2"]
         req = st.request
         act = sim_.planner.coordinator._slots["r2"].active
-        now = act is not None and act is req and req.kind == SubtaskType.NRM and req.subtask_index == 2
+        now = (
+            act is not None
+            and act is req
+            and req.kind == SubtaskType.NRM
+            and req.subtask_index == 2
+        )
         if now and not state["was"]:
             i = sim_.names.index("r2")
             nrm_starts.append(float(np.max(np.abs(sim_.plants[i].q - req.path[0]))))
@@ -240,8 +250,6 @@ def test_unreachable_goals_fail_at_start_with_reasons(cell, planners):
 def test_liveness_bound_fails_what_is_left(cell, planners):
     from dataclasses import replace
 
-    from multiflex_core.planner import PlannerConfig
-
     for p in planners.values():
         p.robot.set_holding(False)
     job = parse_job(tomllib.loads(_feeder_tasks(4)), CellInfoView(cell))
@@ -306,24 +314,32 @@ def _q(x, y=0.0, z=0.0):
 def _make(vertices_b=(), **cfg):
     from multiflex_core.voxels import VoxelGrid, path_samples, rasterize_capsules
 
-    grid = VoxelGrid(origin=np.array([-1.0, -1.0, -1.0]), shape=np.array([50, 50, 50]), resolution=0.04)
+    grid = VoxelGrid(
+        origin=np.array([-1.0, -1.0, -1.0]), shape=np.array([50, 50, 50]), resolution=0.04
+    )
 
     def swept(model, path, extra):
         Q = path_samples(np.atleast_2d(path), model.max_point_speed_bound(), grid.resolution)
         caps = np.concatenate([model.capsules(q) for q in Q])
-        return rasterize_capsules(grid, caps, np.repeat(model.capsule_radius, Q.shape[0]), extra + grid.resolution / 2)
+        return rasterize_capsules(
+            grid, caps, np.repeat(model.capsule_radius, Q.shape[0]), extra + grid.resolution / 2
+        )
 
     models = {"a": PointRobot("a"), "b": PointRobot("b")}
     planners = {"a": FakePlanner(), "b": FakePlanner(vertices_b)}
     park = {"a": _q(-0.6), "b": _q(0.6)}
-    mc = MotionCoordinator(models, planners, grid, {"a": 2, "b": 1}, park, swept, CoordinatorConfig(**cfg))
+    mc = MotionCoordinator(
+        models, planners, grid, {"a": 2, "b": 1}, park, swept, CoordinatorConfig(**cfg)
+    )
     mc.observe("a", _q(-0.6))
     mc.observe("b", _q(0.6))
     return mc
 
 
 def _rm(robot, goal, task="t", idx=0):
-    return MotionRequest(robot=robot, task_id=task, subtask_index=idx, kind=SubtaskType.RM, q_goal=goal)
+    return MotionRequest(
+        robot=robot, task_id=task, subtask_index=idx, kind=SubtaskType.RM, q_goal=goal
+    )
 
 
 def test_parking_a_parked_robot_is_not_a_resolution():
@@ -363,7 +379,18 @@ def test_resumption_rule_reenters_before_a_displaced_nrm():
     mc.observe("a", _q(-0.3))
     mc.request(_rm("b", _q(-0.3, 0.35), task="tb"))
     mc.cycle(t=0.0)
-    mc.request(MotionRequest("a", "ta", 1, SubtaskType.NRM, path=path, bundle="x", bundle_start=True, volume_path=path))
+    mc.request(
+        MotionRequest(
+            "a",
+            "ta",
+            1,
+            SubtaskType.NRM,
+            path=path,
+            bundle="x",
+            bundle_start=True,
+            volume_path=path,
+        )
+    )
     rep = mc.cycle(t=0.04)
     assert [w.robot for w in rep.waits] == ["a"]
     # b's motion ends far away; a has meanwhile been pushed 5 cm off its start pose
@@ -462,7 +489,9 @@ def test_standoff_is_detected_resolved_by_yielding_then_fails_bounded(cell, plan
                 cp.on_done("r2", c.seq, t + 0.04)  # r2 "arrives" but is still measured at q2
         t += 0.04
     s = cp.summary(t)
-    assert any(c.robot == "r1" and not c.waiting and not c.park for c in cmds), "r1's RM was dispatched"
+    assert any(c.robot == "r1" and not c.waiting and not c.park for c in cmds), (
+        "r1's RM was dispatched"
+    )
     assert s["standoffs_detected"] == 3, s
     assert len(r2_moves) >= 1, "the lower-priority robot yields"
     assert s["standoffs_unresolved"] == 1 and s["standoffs_resolved"] == 0
