@@ -406,17 +406,16 @@ class CoalChecker:
             # root runs: samples with constant holding (and reactive, for clearance)
             key = holding[:, list(rob)]
             ok = np.ones(N1, dtype=bool) if kind == "sep" else reactive[:, rob[0]].astype(bool)
+            # a new run starts where the flags change or a non-checked sample ends one
+            change = np.ones(N1, dtype=bool)
+            change[1:] = np.any(key[1:] != key[:-1], axis=1) | ~ok[:-1]
             runs: list[tuple[int, int]] = []
-            k = 0
-            while k < N1:
-                if not ok[k]:
-                    k += 1
-                    continue
-                s = k
-                while k + 1 < N1 and ok[k + 1] and np.array_equal(key[k + 1], key[s]):
-                    k += 1
-                runs.append((s, k))
-                k += 1
+            starts = np.nonzero(change & ok)[0]
+            for s in starts:
+                e = int(s)
+                while e + 1 < N1 and ok[e + 1] and not change[e + 1]:
+                    e += 1
+                runs.append((int(s), e))
             ctx.append((kind, rob, runs, Lc[:, list(rob)].sum(axis=1), {}))
 
         req = self.required

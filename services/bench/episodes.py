@@ -51,7 +51,7 @@ REF_SCENARIOS = ("fixture_line", "head_on", "random_goals")
 REF_DURATION_S = {1.0: (0.2, 0.35), 4.0: (0.5, 0.9), 16.0: (1.5, 2.5)}
 #: tasks of a generated job per period (a 1 ms job episode is one reactive-motion task:
 #: 1 ms costs 16x the wall time of 16 ms per virtual second)
-JOB_TASKS = {1.0: (1, 1), 4.0: (1, 2), 16.0: (1, 3)}
+JOB_TASKS = {1.0: (1, 1), 4.0: (1, 2), 16.0: (1, 2)}
 STALL_S = 4.0  #: no task or sub-task changed state for this long: stalled [s]
 
 
@@ -85,15 +85,26 @@ class EpisodeSpec:
         )
 
 
+#: liveness (job) episodes per cell cycle through these periods: 16 ms three times, 4 ms twice,
+#: 1 ms once — a job needs seconds of virtual time and 1 ms costs 16x the wall time of 16 ms
+#: per virtual second; the planner cycle (40 ms) is the same at every period
+JOB_PERIOD_CYCLE_MS = (16.0, 4.0, 16.0, 1.0, 16.0, 4.0)
+
+
 def campaign_specs(n_safety: int, n_liveness: int, seed0: int = 0) -> list[EpisodeSpec]:
-    """The campaign's episodes: cells and periods cycled, seeds counted up."""
+    """The campaign's episodes: cells and periods cycled, seeds counted up.
+
+    Safety (reference) episodes cycle every (cell, period) pair evenly; liveness (job)
+    episodes cycle the cells evenly and the periods by :data:`JOB_PERIOD_CYCLE_MS`.
+    """
     out = []
-    combos = [(c, p) for c in CELLS for p in PERIODS_MS]
+    combos = [(c, p) for p in PERIODS_MS for c in CELLS]
     for k in range(n_safety):
         c, p = combos[k % len(combos)]
         out.append(EpisodeSpec("ref", c, p, seed0 + k))
+    jcombos = [(c, p) for p in JOB_PERIOD_CYCLE_MS for c in CELLS]
     for k in range(n_liveness):
-        c, p = combos[k % len(combos)]
+        c, p = jcombos[k % len(jcombos)]
         out.append(EpisodeSpec("job", c, p, seed0 + k))
     return out
 
