@@ -204,6 +204,27 @@ def _step_kernel(
                     v = vc + bound
                 elif v < vc - bound:
                     v = vc - bound
+                # never pass the point where the command itself would stop (braking at a): a
+                # plant catching up on a command (after a stall, a lag) must not overshoot it
+                # when the command decelerates; the bound above, relative to the moving
+                # command, alone let it (24 degrees on a shoulder after a 100 ms stall)
+                # (with the command's speed as far as a feasible stream can have changed since
+                # the last step: after a gap, (c - c_prev)/dt overstates it)
+                vs = vc
+                if vs > 0.0 and vs > max(v0, 0.0) + a * dt:
+                    vs = max(v0, 0.0) + a * dt
+                elif vs < 0.0 and vs < min(v0, 0.0) - a * dt:
+                    vs = min(v0, 0.0) - a * dt
+                # signed distance to the command's stop: c, then steps at vs - a·dt, vs - 2a·dt, …
+                s = e + vs * (abs(vs) / (2.0 * a) - 0.5 * dt)
+                if s >= 0.0:
+                    hi = _brake_bound(s, a, dt) * (1.0 + 1e-9) + 1e-12  # (round-off slack)
+                    if v > hi:
+                        v = hi
+                else:
+                    lo_s = -_brake_bound(-s, a, dt) * (1.0 + 1e-9) - 1e-12
+                    if v < lo_s:
+                        v = lo_s
         # joint limits: keep the ability to stop inside [q_min, q_max]
         up = _brake_bound(q_max[i] - qi - margin, a, dt)
         lo = -_brake_bound(qi - q_min[i] - margin, a, dt)

@@ -251,3 +251,70 @@ def test_step_cost_is_microseconds() -> None:
     t_step = timeit.timeit(lambda: step(s, cmd, 0.004, p), number=n) / n
     t_dec = timeit.timeit(lambda: decelerate(s, 0.004, p), number=n) / n
     print(f"\nplant.step {t_step * 1e6:.2f} us/call, plant.decelerate {t_dec * 1e6:.2f} us/call")
+
+
+# ----------------------------------------------------------------------------- stalls
+J = 2  # the elbow: its range (-29..256 deg) holds every test stream from 0
+
+def _stalled_stream(v_peak: float, a: float, dt: float, stall_at: int, stall_n: int):
+    """A feasible LSPB-like setpoint stream on one joint (accelerate, cruise, brake to a
+    stop at exactly ``a``) with ``stall_n`` periods missing from ``stall_at`` on (the
+    controller then keeps its last setpoint, as after a late RT loop). Yields the setpoint
+    of each period (None while stalled) and returns the stop position."""
+    q = 0.0
+    v = 0.0
+    out = []
+    k = 0
+    phase = 0
+    while True:
+        if phase == 0:
+            v = min(v + a * dt, v_peak)
+            if v >= v_peak:
+                phase = 1
+                k_cruise = k
+        elif phase == 1:
+            if k - k_cruise > 10:
+                phase = 2
+        else:
+            v = max(v - a * dt, 0.0)
+        q += v * dt
+        out.append(q)
+        k += 1
+        if phase == 2 and v <= 0.0:
+            break
+    last = len(out) - 1  # the final setpoint always arrives
+    stream = [None if stall_at <= i < min(stall_at + stall_n, last) else x for i, x in enumerate(out)]
+    return stream, out[-1]
+
+
+@pytest.mark.parametrize("dt", [0.001, 0.004, 0.016])
+@pytest.mark.parametrize("stall_n", [1, 5, 25, 60])
+def test_catching_up_after_a_stall_never_passes_the_commands_stop(dt: float, stall_n: int) -> None:
+    """A setpoint stream that stalls (the loop woke late) and then resumes at its old speed
+    and brakes to a stop: the plant catches up but never overshoots the stop position.
+
+    The soak's clearance violation (a 2.8 cm finger into the feeder): after a 100 ms stall
+    the dead-beat plant caught up on r1's shoulder at 226 deg/s, faster than its command,
+    and overshot the command's stop by 24 degrees (the old bound was relative to the
+    moving command, and the command decelerated as fast as the plant can)."""
+    p = params(0.0)
+    a = float(DDQ_MAX[J])
+    rng = np.random.default_rng(stall_n)
+    for v_peak_frac in (0.3, 0.6, 0.9):
+        v_peak = v_peak_frac * float(DQ_MAX[J])
+        n_acc = int(v_peak / (a * dt))
+        for stall_at in sorted(set(rng.integers(1, max(2, n_acc + 10), 6).tolist())):
+            stream, q_stop = _stalled_stream(v_peak, a, dt, stall_at, stall_n)
+            s = PlantState(np.zeros(6))
+            last = np.zeros(6)
+            q_max_seen = 0.0
+            for sp in stream + [None] * 400:
+                if sp is not None:
+                    last[J] = sp
+                step(s, last, dt, p)
+                q_max_seen = max(q_max_seen, float(s.q[J]))
+            # braking during the stall stops short of the stream's own stop (the stream is
+            # feasible: from any of its states it can stop by q_stop at a); after it resumes,
+            # catching up must not pass it either
+            assert q_max_seen <= q_stop + a * dt * dt, (v_peak, stall_at, q_max_seen - q_stop)
+            np.testing.assert_allclose(s.q[J], q_stop, atol=1e-9)

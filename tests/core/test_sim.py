@@ -137,3 +137,50 @@ def test_nrm_reservation_keeps_the_other_robot_out(cell, planners):
     assert seen_reservation, "r1's NRM ran with a reservation"
     assert not intrusions, f"r2 entered r1's reserved volume at t={intrusions[:3]}"
     assert s["clearance_violations"] == 0
+
+
+def test_a_stalled_setpoint_stream_does_not_drive_an_arm_into_the_feeder(cell, planners):
+    """Regression (the CI soak's 6 clearance violations, r1's finger 2.8 cm into the feeder).
+
+    In the real-time stack the setpoint stream stalls now and then (the loop wakes late, the
+    host preempts it); the controller keeps its last setpoint meanwhile. r1 heading for the
+    soak's "feeder, offset_z 0.08" goal with r2 resting at home: after a 100 ms stall early
+    in the motion the controller's servo caught up on the resumed stream faster than the
+    stream itself and overshot its stop by 24 degrees on the shoulder — the tool 11 cm below
+    its goal, tilted, the fingers in the feeder (min clearance -0.0281 m, exactly the soak's
+    figure). The simulation never stalls, so it never showed it. Here the local planner
+    does not run for 100 ms (the plant tracks the last command) at several phases of the
+    approach; every run must keep the required clearance."""
+    from multiflex_core.local_planner import StepStatus
+
+    home = [0, -138, 208, 0, 110, 0]
+    job = parse_job(
+        {
+            "job": {"name": "stall"},
+            "tasks": [
+                {"id": "r1_feeder", "robots": ["r1"], "subtasks": [
+                    {"type": "RM", "goal": {"station": "feeder", "offset_z": 0.08}},
+                    {"type": "Idle", "duration_s": 0.3},
+                    {"type": "RM", "goal": {"joints_deg": home}},
+                ]},
+                {"id": "r2_hold", "robots": ["r2"], "subtasks": [{"type": "Idle", "duration_s": 0.5}]},
+            ],
+        },
+        CellInfoView(cell),
+    )  # fmt: skip
+    worst = np.inf
+    for t_stall in (0.05, 0.1, 0.15, 0.2, 0.3):
+        sim = _sim(cell, job, planners, seed=0, max_time_s=30.0)
+        real, clk = sim.local.update, sim.clock
+
+        def stalled(inp, out, real=real, clk=clk, t0=t_stall):
+            if t0 <= clk.now() < t0 + 0.1:
+                return StepStatus.OK  # the loop is late: no new setpoint this period
+            return real(inp, out)
+
+        sim.local.update = stalled
+        s = sim.run().summary
+        assert s["clearance_violations"] == 0, (t_stall, s["min_clearance_m"])
+        assert s["completed_tasks"] == 2, s["failures"]
+        worst = min(worst, s["min_clearance_m"])
+    assert worst >= s["required_clearance_m"]
