@@ -809,7 +809,11 @@ def _scatter_vr_a(
                 v_r[k, c] = acc
             ga = 0.0
             for i in range(6):
-                g = buf_n[k, 0] * Jo[m, 0, i] + buf_n[k, 1] * Jo[m, 1, i] + buf_n[k, 2] * Jo[m, 2, i]
+                g = (
+                    buf_n[k, 0] * Jo[m, 0, i]
+                    + buf_n[k, 1] * Jo[m, 1, i]
+                    + buf_n[k, 2] * Jo[m, 2, i]
+                )
                 ga += abs(g) * ddq_max_j[i]
             a = a_scale * ga
             a_other[k] = a_fix if a > a_fix else a
@@ -831,7 +835,9 @@ def _speed_bounds(
 
 
 @numba.njit(cache=True)
-def _rows_binding(n: int, G: NDArray[np.float64], h: NDArray[np.float64], v: NDArray[np.float64]) -> int:
+def _rows_binding(
+    n: int, G: NDArray[np.float64], h: NDArray[np.float64], v: NDArray[np.float64]
+) -> int:
     """1 when some row ``G_k v ≤ h_k`` is active (within 1e-6 m/s) at the command, else 0."""
     for k in range(n):
         g = 0.0
@@ -1334,7 +1340,13 @@ class LocalPlanner:
         b.d_robot = dmin
         if self._n_static:
             self._pair_cs(
-                caps, r.capsule_radius, *self._st_arrays, b.D_static, b.PA_static, b.PB_static, b.N_static
+                caps,
+                r.capsule_radius,
+                *self._st_arrays,
+                b.D_static,
+                b.PA_static,
+                b.PB_static,
+                b.N_static,
             )
             # structural pairs (always within d_react, e.g. the turret over its table) are masked
             np.copyto(b.D_static, np.inf, where=self._structural[i])
@@ -1373,7 +1385,9 @@ class LocalPlanner:
         )  # fmt: skip
         if n == 0:
             return 0, dmin
-        b.closing = _closing_speed(n, b.buf_src, b.buf_d, b.G, self.dq[i], b.buf_n, b.v_r, cfg.d_eq, cfg.brake_decel_mps2)
+        b.closing = _closing_speed(
+            n, b.buf_src, b.buf_d, b.G, self.dq[i], b.buf_n, b.v_r, cfg.d_eq, cfg.brake_decel_mps2
+        )
         self.relaxed_rows += _relax_rows(
             n, b.G, b.h, self.q[i], self.dq[i], r.q_min, r.q_max, r.dq_max, r.ddq_max, T, 1e-6,
             cfg.escape_decel, b.relax_work,

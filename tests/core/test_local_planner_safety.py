@@ -136,7 +136,9 @@ def test_straight_line_through_the_feeder_at_full_speed_keeps_clearance(cell, pe
 def test_two_arms_head_on_at_full_speed_keep_separation(cell, period_ms):
     """Both arms are driven through each other (each one's goal beyond the other's tool) at
     full joint speed: the robot–robot rows must brake both before d_eq − μ."""
-    lp, robots, plants, params, cfg, mon = _setup(cell, statics=False, period_ms=period_ms, **ADVERSARIAL)
+    lp, robots, plants, params, cfg, mon = _setup(
+        cell, statics=False, period_ms=period_ms, **ADVERSARIAL
+    )
     # r1's goal is on r2's side of the wheel station and vice versa (robots face each other)
     goals = [
         _ik(cell, robots[0], "wheel", 0.15, plants[0].q, dx=0.10, dy=0.30),
@@ -176,7 +178,9 @@ def test_random_straight_references_at_full_speed_keep_clearance(cell):
             plants[i] = PlantState(q0[i])
             lp.resync(i, q0[i])
             lp.set_plan(i, i + 1, np.vstack([q0[i], q1[i]]), reactive=True)
-        horizon = min(1.5, max(lp._buf[0].plan.trajectory.duration, lp._buf[1].plan.trajectory.duration))
+        horizon = min(
+            1.5, max(lp._buf[0].plan.trajectory.duration, lp._buf[1].plan.trajectory.duration)
+        )
         sep, clr, fb = _run(lp, plants, params, cfg, mon, int(horizon / cfg.period_s))
         worst.append((min(sep, clr), case, period_ms, fb))
     bad = [w for w in worst if w[0] < 0.04 - 0.005 or w[3]]
@@ -198,7 +202,8 @@ def test_standoff_counts_oscillations_and_reports_no_progress(cell):
     out = LocalPlannerOutput.zeros(n)
     no_progress, active = 0.0, 0
     t, seq, leg = 0.0, 10, 1.0
-    for k in range(int(8.0 / cfg.period_s)):
+    steps = int(8.0 / cfg.period_s)
+    for _ in range(steps):
         if t >= (seq - 10) * leg:  # a new sweep leg every second
             lp.set_plan(1, seq, np.vstack([lp.q[1], ends[seq % 2]]), reactive=False)
             seq += 1
@@ -215,7 +220,7 @@ def test_standoff_counts_oscillations_and_reports_no_progress(cell):
         t += cfg.period_s
     assert lp.counters()["oscillations"] >= 2
     assert no_progress > 1.0
-    assert active > 0.5 * k
+    assert active > 0.5 * steps
 
 
 def test_a_single_push_back_is_not_an_oscillation(cell):
