@@ -199,6 +199,18 @@ def render(report: dict[str, Any]) -> str:
         if j["waiting"]:
             extra += f" waiting {', '.join(j['waiting'])}"
         lines.append(f"  {j['job_id']} {j['state']:<9} {100 * j['progress']:5.1f} %{extra}")
+    jc = {
+        k.split(".", 1)[1]: v
+        for k, v in report["telemetry"].get("planner", {}).get("counters", {}).items()
+        if k.startswith("job.")
+    }
+    if jc:
+        lines.append(
+            f"  coordination (running job): waits {jc.get('waits', 0)}, standoffs detected "
+            f"{jc.get('standoffs_detected', 0)} / resolved {jc.get('standoffs_resolved', 0)} / "
+            f"unresolved {jc.get('standoffs_unresolved', 0)}, deadlocks {jc.get('deadlocks_detected', 0)}, "
+            f"escalations {jc.get('escalations', 0)}"
+        )
     lines.append("loop statistics:")
     for svc, t in sorted(report["telemetry"].items()):
         stats = ", ".join(f"{k} {v:g}" for k, v in sorted(t["stats"].items()))

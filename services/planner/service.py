@@ -364,6 +364,7 @@ class _Run:
     t_setpoint_first: float | None = None
     task_robot: dict[str, str] = field(default_factory=dict)
     robot_status: dict[str, dict[str, Any]] = field(default_factory=dict)
+    counts: dict[str, int] = field(default_factory=dict)  # waits, standoffs, deadlocks (core)
     plans_sent: int = 0
     sent_end: dict[str, dict[int, NDArray[np.float64]]] = field(default_factory=dict)
     hold_q: dict[str, NDArray[np.float64]] = field(default_factory=dict)
@@ -863,6 +864,8 @@ class PlannerService:
                 task = st.get("task") or ""
                 if task and len(task) < 200:
                     counters[f"robot.{r}.task.{task}"] = int(st.get("subtask", -1))
+            for k, v in run.counts.items():
+                counters[f"job.{k}"] = int(v)
         return m.Telemetry(self.cfg.name, self.clock.now(), stats, counters)
 
     async def _lag_probe(self) -> None:
@@ -1050,6 +1053,14 @@ class PlannerService:
                 cp.observe(robot, q, moving)
             cmds = cp.cycle(t)
         status = cp.status() if want_status else None
+        if status is not None:  # the coordination counts `multiflex status` shows
+            cs = cp.coordinator.stats
+            status["counts"] = {
+                "waits": int(cs.get("waits", 0)),
+                "deadlocks_detected": int(cs.get("deadlocks", 0)),
+                "escalations": int(cs.get("escalations", 0)),
+                **{f"standoffs_{k}": int(v) for k, v in cp.standoffs.items()},
+            }
         robot_of: dict[str, str] = {}
         if want_status:
             tp = cp.task_planner
@@ -1303,6 +1314,7 @@ class PlannerService:
         job = run.job
         robots = status.get("robots", {})
         run.robot_status = {r: dict(v) for r, v in robots.items()}
+        run.counts = dict(status.get("counts", {}))
         waiting_tasks = {v.get("task") for v in robots.values() if v.get("waiting")}
         tasks: dict[str, m.TaskState] = {}
         ended = 0
