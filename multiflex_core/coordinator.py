@@ -49,7 +49,8 @@ time, never silently:
 0. **wait** — retried every cycle (a brief mutual wait resolves by itself);
 1. **move the blocker** — a wait-for cycle older than ``deadlock_after_cycles``, or a wait
    on a robot that has nothing to do (older than ``idle_blocker_after_cycles``), moves the
-   blocker (the lowest-priority robot of a cycle that is not inside a bundle; the idle
+   blocker (an idle blocker that has no clearing path now — boxed in, often by the waiting
+   robot itself — makes the waiting robot retreat to its park pose first) (the lowest-priority robot of a cycle that is not inside a bundle; the idle
    robot) to its park pose if it is not there and that pose clears the waiting robot's
    volume, else to a *clearing pose*: the nearest (weighted joint metric) vertex of the
    blocker's roadmap whose inflated body voxels do not intersect the waiting robot's goal /
@@ -237,6 +238,7 @@ class CoordinatorConfig:
         resume_tol_rad: a non-reactive request starts only within this of the pose it was
             resolved from (∞-norm) [rad], else a re-entry RM goes first.
         clearing_candidates: roadmap vertices checked (nearest first) for a clearing pose.
+        min_move_rad: a clearing pose is at least this far (∞-norm) from where the robot is.
     """
 
     inflate_m: float = 0.05
@@ -250,6 +252,7 @@ class CoordinatorConfig:
     ageing_s: float = 1.0
     resume_tol_rad: float = 0.02
     clearing_candidates: int = 40
+    min_move_rad: float = 0.05
 
 
 # Signature of the volume rasterizer: (robot model, path (m,6), extra radius) -> flat voxel ids.
@@ -284,6 +287,10 @@ class _Slot:
     move_reason: str = ""  # why the current park / clearing move was sent
     displaced: bool = False  # held or moved since its pending request was queued
     clear_retry_t: float = -1.0  # no clearing-pose search before this time (after a failed one)
+    last_resolution_cycle: int = -1
+    clear_for: tuple[str, NDArray[np.bool_]] | None = None  # (waiter, volume) to clear once it left
+    wait_key: tuple[str, int] | None = None  # (task, sub-task) whose Wait clock runs
+    wait_key_t0: float = 0.0  # when that sub-task first waited (kept across re-requests)
 
 
 class MotionCoordinator:
@@ -362,15 +369,19 @@ class MotionCoordinator:
         s.q[:] = q
         s.moving = moving
 
-    def request(self, req: MotionRequest) -> None:
-        """Queue the next sub-task of a robot (replaces a not-yet-dispatched one)."""
+    def request(self, req: MotionRequest, requeued: bool = False) -> None:
+        """Queue the next sub-task of a robot (replaces a not-yet-dispatched one).
+
+        ``requeued``: the request was queued before (and taken back): the resumption rule
+        applies whatever happened since.
+        """
         s = self._slots[req.robot]
         s.pending = req
         s.pending_volume = None
         s.hold_sent = False
         s.resume_req = None
         s.resolutions = 0
-        s.displaced = s.parking
+        s.displaced = s.parking or requeued
 
     def request_park(self, robot: str) -> None:
         """Send an idle robot to its parking configuration at the next cycle (if still idle)."""
@@ -431,6 +442,10 @@ class MotionCoordinator:
         s.wait_cycles = 0
         s.resolutions = 0
         s.parking = False
+        s.clear_for = None
+        for o in self._slots.values():
+            if o.clear_for is not None and o.clear_for[0] == robot:
+                o.clear_for = None
         if self._zone_owner == robot:
             self._zone_owner = None
 
@@ -518,6 +533,23 @@ class MotionCoordinator:
         for y, x in self._yields:
             self._yield(self._slots[y], self._slots[x], rep)
         self._yields.clear()
+        for o in self._slots.values():
+            if o.clear_for is None:
+                continue
+            w = self._slots[o.clear_for[0]]
+            if w.parking:
+                continue  # the waiting robot is still retreating
+            done = self._clear_for(o, [w], rep, reason="blocking", keep=o.clear_for[1].copy())
+            if done is None:
+                continue
+            o.clear_for = None
+            if done is False and w.pending is not None:
+                self._escalate(
+                    w,
+                    rep,
+                    f"robot {o.name} has no reachable pose clear of this sub-task's volume "
+                    f"(conflict with {o.name} persists)",
+                )
 
         order = sorted(
             self._order, key=lambda n: (-self.effective_priority(n), -self._slots[n].priority, n)
@@ -570,7 +602,11 @@ class MotionCoordinator:
         if s.waiting is None:
             self.stats["waits"] += 1
             s.wait_cycles = 0
-            s.wait_t0 = self._now
+            key = (req.task_id, req.subtask_index)
+            if s.wait_key != key:
+                s.wait_key, s.wait_key_t0 = key, self._now
+            # the timeout / ageing clock of a sub-task survives re-requests and re-entries
+            s.wait_t0 = s.wait_key_t0
         s.waiting = info
         s.wait_cycles += 1
         rep.waits.append(info)
@@ -582,6 +618,14 @@ class MotionCoordinator:
         # inside a running bundle: the reservation is already held
         if s.in_bundle and req.bundle and not req.bundle_start:
             self._dispatch(s, rep, req, self._direct_path(s, req), keep_reservation=True)
+            return
+        clearing = [
+            o.name
+            for o in self._slots.values()
+            if o.clear_for is not None and o.clear_for[0] == s.name
+        ]
+        if clearing:
+            self._wait(s, rep, WaitReason.BODY, clearing)  # until they moved out of its way
             return
         if req.kind == SubtaskType.IDLE:
             self._dispatch(s, rep, req, s.q[None, :].copy(), keep_reservation=False)
@@ -727,8 +771,10 @@ class MotionCoordinator:
         s.pending_volume = None
         s.waiting = None
         s.wait_cycles = 0
-        s.resolutions = 0
         s.hold_sent = False
+        s.resolutions = 0
+        if not req.reentry:
+            s.wait_key = None
         if not keep_reservation and not s.in_bundle:
             s.reservation = None
         rep.commands.append(
@@ -789,13 +835,15 @@ class MotionCoordinator:
                 (self._slots[n] for n in cyc if not self._slots[n].in_bundle),
                 key=lambda s: (self.effective_priority(s.name), s.priority, s.name),
             )
+            tried: list[bool | None] = []
             for victim in candidates:
                 waiters = [self._slots[n] for n in cyc if victim.name in graph[n]]
-                if self._clear_for(victim, waiters, rep, reason="deadlock"):
+                tried.append(self._clear_for(victim, waiters, rep, reason="deadlock"))
+                if tried[-1]:
                     self.stats["deadlocks_resolved"] += 1
                     self._unresolvable.pop(key, None)
                     break
-            else:
+            if tried and all(x is False for x in tried):
                 # nobody can get out of the way: after max_resolutions such detections the
                 # lowest-priority waiting member gives its request up (rung 2/3)
                 n = self._unresolvable.get(key, 0) + 1
@@ -827,7 +875,21 @@ class MotionCoordinator:
                     or o.in_bundle
                 ):
                     continue
-                self._clear_for(o, [s], rep, reason="blocking")
+                if self._clear_for(o, [s], rep, reason="blocking") is False and not s.in_bundle:
+                    # the idle robot is boxed in (no clearing path now, often because of the
+                    # waiting robot itself): the waiting robot retreats first, then it is
+                    # cleared for; the waiter's request stays pending (resumption rule applies)
+                    keep = s.pending_volume
+                    if (
+                        s.active is None
+                        and keep is not None
+                        and self._park(s, rep, reason=f"retreat: let {o.name} clear")
+                    ):
+                        o.clear_for = (s.name, keep.copy())
+                        self._note_resolution(
+                            s, [s], rep, f"{s.name} retreated to let {o.name} clear"
+                        )
+                        break
         # the ladder's upper rungs: repeated resolutions or a Wait that lasts too long
         for s in self._slots.values():
             if s.waiting is None or s.pending is None or s.in_bundle:
@@ -867,8 +929,8 @@ class MotionCoordinator:
         Q = getattr(rm, "q", None)
         if Q is None:
             return True
-        half = 0.5 * self.cfg.inflate_m
-        for i in self._clearing_candidates(s, keep)[: self.cfg.clearing_candidates]:
+        half = 0.5 * self.cfg.inflate_m + self.grid.resolution
+        for i in self._clearing_candidates(s, keep)[:1000]:
             if not np.any(self._volume(s, np.asarray(Q[int(i)], dtype=np.float64), half) & keep):
                 return True
         return False
@@ -890,17 +952,18 @@ class MotionCoordinator:
         rep: CycleReport,
         reason: str,
         keep: NDArray[np.bool_] | None = None,
-    ) -> bool:
+    ) -> bool | None:
         """Move ``o`` so that it no longer blocks ``waiters`` (rung 1). True if it was sent.
 
         Its park pose if it is not there and that pose clears every waiter's volume, else the
-        nearest clearing pose of its roadmap. Refused (False) if ``o`` is parking, in a bundle,
-        executing a non-reactive motion, or no such pose / path exists.
+        nearest clearing pose of its roadmap. False: no such pose / path exists now. None: not
+        tried now (``o`` is parking, in a bundle, runs a non-reactive motion, or a failed
+        search backs off).
         """
         if o.parking or o.in_bundle:
-            return False
+            return None
         if o.active is not None and o.active.kind != SubtaskType.RM:
-            return False
+            return None
         if keep is None:
             keep = np.zeros(self._n_vox, dtype=bool)
         for w in waiters:
@@ -917,7 +980,7 @@ class MotionCoordinator:
                 self._note_resolution(o, waiters, rep, f"parked {o.name}")
                 return True
         if self._now < o.clear_retry_t:
-            return False
+            return None
         path = self._clearing_path(o, keep)
         if path is None:
             self.stats["refused_resolutions"] += 1
@@ -946,7 +1009,9 @@ class MotionCoordinator:
         self, o: _Slot, waiters: Sequence[_Slot], rep: CycleReport, what: str
     ) -> None:
         for w in waiters:
-            w.resolutions += 1
+            if w.last_resolution_cycle != self.stats["cycles"]:
+                w.resolutions += 1  # at most one per cycle, however many robots were moved
+                w.last_resolution_cycle = self.stats["cycles"]
             rep.resolutions.append((w.name, o.name, what))
 
     def _at(self, s: _Slot, q: NDArray[np.float64], tol_rad: float = 1e-2) -> bool:
@@ -979,7 +1044,10 @@ class MotionCoordinator:
             if tried >= self.cfg.clearing_candidates:
                 break
             qv = Q[int(i)]
-            vol = self._volume(o, qv, half)
+            if float(np.max(np.abs(qv - o.q))) < self.cfg.min_move_rad:
+                continue  # a move that changes (almost) nothing is not a resolution
+            # one voxel of margin: the robot stops within the local planner's goal tolerance
+            vol = self._volume(o, qv, half + self.grid.resolution)
             if np.any(vol & keep) or np.any(vol & others):
                 continue
             tried += 1

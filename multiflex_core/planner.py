@@ -638,6 +638,15 @@ class CellPlanner:
             and len(tp.allowed(task_id)) > 1
         )
         if not reversible:
+            if why.startswith("conflict"):
+                # repeated resolutions, but the task cannot move to another robot (it holds
+                # the part / did non-reactive work): keep waiting; the sub-task's Wait clock
+                # keeps running, so the per-wait timeout still ends it
+                self._note(f"{robot}: task {task_id} cannot be handed off ({why}); waits on")
+                if st.request is not None:
+                    st.seq = 0
+                    self.coordinator.request(st.request, requeued=True)
+                return
             self._fail(robot, task_id, idx, f"{why}; no other robot can take it over", t)
             return
         self.handoffs.append(
@@ -653,7 +662,12 @@ class CellPlanner:
         st.request = None
         st.seq = 0
         st.so_key = None
-        self._close_wait(robot, t, ended=f"timed out: {why}; task given back for another robot")
+        self._close_wait(
+            robot,
+            t,
+            ended=f"{'timed out' if why.startswith('waited') else 'escalated'}: {why}; "
+            "task given back for another robot",
+        )
         tp.give_back(robot, task_id, why, t)
         self._check_complete(t)
 

@@ -583,7 +583,7 @@ def test_unresolvable_deadlock_escalates_the_lowest_priority_robot():
     mc.request(_rm("a", _q(0.6), task="ta"))
     mc.request(_rm("b", _q(-0.6), task="tb"))
     handoffs, parks = [], []
-    for k in range(40):
+    for k in range(200):
         rep = mc.cycle(t=0.04 * k)
         handoffs += rep.handoffs
         parks += rep.parked
@@ -592,9 +592,10 @@ def test_unresolvable_deadlock_escalates_the_lowest_priority_robot():
     assert not parks, "parking a parked robot is not a resolution"
     assert handoffs and handoffs[0][:2] == ("b", "tb")
     assert "no robot of the cycle can move" in handoffs[0][3]
-    assert mc.stats["deadlocks"] == 3 and mc.stats["deadlocks_resolved"] == 0
+    assert mc.stats["deadlocks"] >= 3 and mc.stats["deadlocks_resolved"] == 0
+    assert 2.0 <= 0.04 * k <= 4.0, "three real searches, 1 s apart (failed searches back off)"
     mc.observe("b", _q(0.9, 0.5))  # b is taken elsewhere (another task / operator)
-    rep = mc.cycle(t=2.0)
+    rep = mc.cycle(t=0.04 * k + 0.04)
     assert [c.robot for c in rep.commands if not c.waiting] == ["a"]
 
 
