@@ -192,6 +192,15 @@ class LocalPlannerConfig:
             deceleration / acceleration away along the row per period, within what the joint
             limits give (``_relax_rows``) [m/s²]. Before, such a row only asked for joint-wise
             braking: a robot at rest inside d_eq never retreated.
+        follow_tol_rad: following-error guard. The stepper plans on its own commanded state;
+            when the measured joints are farther than this (∞-norm, plus half a period of
+            motion) from every one of its last ``follow_history`` commands — the robot fell
+            behind its setpoints after a stalled stream, a lagging servo, a controller that
+            held — the reference stops and the command brakes within the limits until the
+            robot has caught up, so the robot is never far from the state the collision rows
+            were computed for. 0 disables it [rad].
+        follow_history: commands kept for that comparison (the measured state is that many
+            periods old at most).
     """
 
     period_s: float = 0.004
@@ -222,6 +231,8 @@ class LocalPlannerConfig:
     oscillation_pushbacks: int = 2
     oscillation_window_s: float = 10.0
     progress_rad: float = 0.01
+    follow_tol_rad: float = 0.05
+    follow_history: int = 3
 
     @classmethod
     def from_mapping(cls, m: dict[str, object] | None) -> LocalPlannerConfig:
@@ -1048,6 +1059,15 @@ class LocalPlanner:
         self.cycles = 0
         self.relaxed_rows = 0
         self.synced = np.zeros(self.n, dtype=bool)
+        # following-error guard: the last commands, and the measured state's distance to them
+        hist = max(1, int(cfg.follow_history))
+        self._cmd_hist = np.zeros((self.n, hist, 6))
+        self._hist_k = 0
+        self._dev_work = np.zeros((self.n, hist, 6))
+        self._dev_max = np.zeros((self.n, hist))
+        self.follow_dev = np.zeros(self.n)
+        """Per robot, the measured state's distance to its nearest recent command [rad]."""
+        self.follow_holds = np.zeros(self.n, dtype=np.int64)
         self._now = clock.now if clock is not None else None
         self.timed = clock is not None
         self.stage_s = np.zeros(len(STAGE_NAMES))
@@ -1070,6 +1090,7 @@ class LocalPlanner:
         b.phase = int(RobotPhase.HOLD)
         b.prev_ok_static = False
         b.prev_ok_rr = False
+        self._cmd_hist[i] = self.q[i]
         self.synced[i] = True
 
     def set_plan(
@@ -1134,6 +1155,7 @@ class LocalPlanner:
             "slowed_lag_periods": sum(b.slow_lag for b in self._buf),
             "slowed_closing_periods": sum(b.slow_closing for b in self._buf),
             "qp_failures": sum(int(sum(b.qp.failures.values())) for b in self._buf),
+            "follow_hold_periods": int(self.follow_holds.sum()),
         }
 
     # ------------------------------------------------------------------ hot path
@@ -1151,6 +1173,11 @@ class LocalPlanner:
                     self.resync(i, inp.q[i], inp.dq[i])
                 r.update(self.q[i])
                 self._caps[i][:] = r.capsules_cached()
+            # following error: measured joints vs the nearest of the last commands (no allocation)
+            np.subtract(self._cmd_hist, inp.q[:, None, :], out=self._dev_work)
+            np.abs(self._dev_work, out=self._dev_work)
+            np.max(self._dev_work, axis=2, out=self._dev_max)
+            np.min(self._dev_max, axis=1, out=self.follow_dev)
             if now is not None:
                 self.stage_s[0] += now() - t0
             for i in range(self.n):
@@ -1159,6 +1186,8 @@ class LocalPlanner:
                     status = StepStatus.FAULT
                 elif st > 0 and status == StepStatus.OK:
                     status = StepStatus.QP_FALLBACK
+            k = self._hist_k = (self._hist_k + 1) % self._cmd_hist.shape[1]
+            self._cmd_hist[:, k, :] = self.q
         except Exception:  # the one boundary: decelerate everything
             self.faults += 1
             status = StepStatus.FAULT
@@ -1216,6 +1245,15 @@ class LocalPlanner:
                 if sp < s:
                     s = sp
                 b.slow_closing += 1
+            if (
+                cfg.follow_tol_rad > 0.0
+                and self.follow_dev[i] > cfg.follow_tol_rad + 0.5 * self.T * float(np.max(np.abs(dq)))
+            ):
+                # the robot fell behind its commands: hold the reference, brake the command
+                s = 0.0
+                b.q_d[:] = q
+                b.dq_d[:] = 0.0
+                self.follow_holds[i] += 1
             if s < 1.0:
                 b.dq_d *= s
             b.tau += s * self.T

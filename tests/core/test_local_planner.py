@@ -169,10 +169,15 @@ def test_oscillation_is_detected_and_counted(cell):
     goal[0] += 0.6
     lp.set_plan(0, 1, np.vstack([q0, goal]), reactive=True)
     _run(lp, plants, params, cfg, 100)
-    # emulate being pushed back twice (as a stronger reactive constraint would)
+    # emulate being pushed back twice (as a stronger reactive constraint would): the robot
+    # and its command both (a command moved without the robot is a following error, which
+    # the stepper now waits out instead of moving)
     for _ in range(2):
         lp.q[0] = q0
         lp.dq[0] = 0.0
+        plants[0].q[:] = q0
+        plants[0].dq[:] = 0.0
+        plants[0].q_cmd_prev[:] = q0
         _run(lp, plants, params, cfg, 60)
     assert lp.counters()["oscillations"] >= 2
 

@@ -245,13 +245,67 @@ def test_a_single_push_back_is_not_an_oscillation(cell):
                 step(plants[i], out.q_cmd[i], cfg.period_s, params[i])
         return t0 + steps * cfg.period_s
 
+    def push_back():  # the robot and its command (a command moved alone is a following error)
+        lp.q[0] = q0
+        lp.dq[0] = 0.0
+        plants[0].q[:] = q0
+        plants[0].dq[:] = 0.0
+        plants[0].q_cmd_prev[:] = q0
+
     t = run(100, 0.0)
-    lp.q[0] = q0  # pushed back once (as a stronger reactive constraint would)
-    lp.dq[0] = 0.0
+    push_back()  # pushed back once (as a stronger reactive constraint would)
     t = run(60, t)
     assert lp.counters()["oscillations"] == 0
     assert out.no_progress_s[0] > 0.0
-    lp.q[0] = q0  # and again, without having made progress in between
-    lp.dq[0] = 0.0
+    push_back()  # and again, without having made progress in between
     run(60, t)
     assert lp.counters()["oscillations"] == 2
+
+
+# ----------------------------------------------------------------------------- following error
+def _stalled_following_error(cell, follow_tol_rad: float, period_ms: float) -> tuple[float, int]:
+    """r1 swings its base and wrist at full speed; its setpoint stream stalls for 60 ms
+    mid-motion (the loop does not run, the controller holds the last setpoint); returns the
+    largest distance of the measured joints from the commanded state after the stall [rad]
+    and the periods the guard held the reference."""
+    lp, robots, plants, params, cfg, _ = _setup(
+        cell, statics=False, period_ms=period_ms, follow_tol_rad=follow_tol_rad
+    )
+    T = cfg.period_s
+    q0 = plants[0].q.copy()
+    goal = q0 + np.radians([100.0, 0.0, 0.0, 0.0, 0.0, 300.0])
+    lp.set_plan(0, 1, np.vstack([q0, goal]), reactive=True)
+    n = len(plants)
+    inp = LocalPlannerInput.zeros(n)
+    out = LocalPlannerOutput.zeros(n)
+    for i in range(n):
+        out.q_cmd[i] = plants[i].q
+    stall = range(int(0.15 / T), int(0.15 / T) + max(1, int(0.06 / T)))
+    worst = 0.0
+    for k in range(int(3.0 / T)):
+        if k not in stall:
+            inp.t = k * T
+            for i in range(n):
+                inp.q[i] = plants[i].q
+                inp.dq[i] = plants[i].dq
+            assert lp.update(inp, out) in (StepStatus.OK, StepStatus.QP_FALLBACK)
+        for i in range(n):
+            step(plants[i], out.q_cmd[i], T, params[i])
+        if k > stall[-1]:
+            worst = max(worst, float(np.max(np.abs(plants[0].q - out.q_cmd[0]))))
+    assert np.max(np.abs(plants[0].q - goal)) < 1e-2  # it still gets there
+    return worst, int(lp.follow_holds[0])
+
+
+@pytest.mark.parametrize("period_ms", PERIODS_MS)
+def test_a_robot_that_fell_behind_its_setpoints_is_waited_for(cell, period_ms):
+    """After a stalled stream the robot is behind its commands (it braked while the controller
+    held); the stepper must not run on ahead of it (its collision rows are computed for the
+    commanded state): it holds the reference and brakes the command until the robot has
+    caught up, where without the guard the command keeps its whole lead."""
+    guarded, holds = _stalled_following_error(cell, 0.05, period_ms)
+    unguarded, holds0 = _stalled_following_error(cell, 0.0, period_ms)
+    assert holds > 0 and holds0 == 0
+    # the command cannot stop at once (the stream must stay within the acceleration limits),
+    # so some lag remains; it must be clearly smaller than the lead an unguarded command builds
+    assert guarded < 0.8 * unguarded, (guarded, unguarded)
