@@ -37,8 +37,9 @@ job still running at ``t > bound`` has every remaining task failed with the reas
 planner is always ``complete`` within the bound. Each Wait has a per-wait timeout and the
 coordinator's escalation ladder (:mod:`multiflex_core.coordinator`); a request the ladder
 takes away is given back to the Task Planner for another allowed robot while its task has
-done nothing irreversible (no part held, nothing but reactive moves done), else the task
-fails with the reason. Every Wait is in ``summary()["wait_log"]`` with whom it waited for,
+done nothing irreversible (no part held, not pinned, nothing but reactive moves done); else
+the request is queued again and keeps waiting (the sub-task's Wait clock keeps running) until
+the per-wait timeout (``CoordinatorConfig.wait_timeout_s``) fails the task with the reason. Every Wait is in ``summary()["wait_log"]`` with whom it waited for,
 since when and how it ended (``dispatched``, ``dispatched after <resolution>``,
 ``timed out: …``, ``task failed: …``, ``open at end``).
 
