@@ -66,9 +66,14 @@ time, never silently:
    obstacles (the "replan with the other robot as an obstacle" rung); a NO_PATH wait climbs
    the same ladder.
 
-Ageing (fairness): a waiting robot's effective priority grows by one per ``ageing_s``
-of waiting (continuously; ties go to the fixed priority), so a robot that keeps winning the same shared station cannot starve a
-lower-priority one (rule 2 and the processing order use the effective priority).
+Fairness (no starvation): a robot Y that has waited ``fair_wait_s`` or longer *for X*
+has *precedence* over X if X's current task was given to X after Y's Wait began: X's new
+task may not claim (rule 2, as if Y had the higher priority) a volume Y is waiting for, and
+in a wait-for cycle between them X is the one that moves out of the way. Within a task, and
+between robots whose tasks started before the other's Wait, the fixed priority decides as
+before. Precedence follows the order of Wait start times, so it is acyclic; a robot that
+keeps taking new work at a shared station cannot hold off a waiting one for longer than
+about ``fair_wait_s`` plus one sub-task.
 
 Resumption rule. A non-reactive request (NRM, NMA, or the first sub-task of a bundle) was
 resolved from a definite start configuration (its path's first row: the measured pose when
@@ -233,8 +238,9 @@ class CoordinatorConfig:
         max_resolutions: a request whose conflict was resolved this many times and that
             still waits climbs to rung 2 (hand-off / fail) of the ladder.
         wait_timeout_s: a single Wait longer than this climbs to rung 2 [s].
-        ageing_s: a waiting robot gains one priority level per this much waiting [s]
-            (fairness; <= 0 disables).
+        fair_wait_s: a robot waiting this long has precedence over robots that got their
+            current task after its Wait began (module docstring, "Fairness") [s]; <= 0
+            disables.
         resume_tol_rad: a non-reactive request starts only within this of the pose it was
             resolved from (∞-norm) [rad], else a re-entry RM goes first.
         clearing_candidates: roadmap vertices checked (nearest first) for a clearing pose.
@@ -249,7 +255,7 @@ class CoordinatorConfig:
     cycle_s: float = 0.04
     max_resolutions: int = 3
     wait_timeout_s: float = 120.0
-    ageing_s: float = 1.0
+    fair_wait_s: float = 10.0
     resume_tol_rad: float = 0.02
     clearing_candidates: int = 40
     min_move_rad: float = 0.05
@@ -288,6 +294,8 @@ class _Slot:
     displaced: bool = False  # held or moved since its pending request was queued
     clear_retry_t: float = -1.0  # no clearing-pose search before this time (after a failed one)
     last_resolution_cycle: int = -1
+    task_id: str = ""  # the task of the latest request
+    task_t0: float = 0.0  # when the first request of that task was queued
     clear_for: tuple[str, NDArray[np.bool_]] | None = None  # (waiter, volume) to clear once it left
     wait_key: tuple[str, int] | None = None  # (task, sub-task) whose Wait clock runs
     wait_key_t0: float = 0.0  # when that sub-task first waited (kept across re-requests)
@@ -376,6 +384,8 @@ class MotionCoordinator:
         applies whatever happened since.
         """
         s = self._slots[req.robot]
+        if req.task_id != s.task_id:
+            s.task_id, s.task_t0 = req.task_id, self._now
         s.pending = req
         s.pending_volume = None
         s.hold_sent = False
@@ -463,12 +473,25 @@ class MotionCoordinator:
     def priority(self, robot: str) -> int:
         return self._slots[robot].priority
 
-    def effective_priority(self, robot: str) -> float:
-        """Priority plus ageing: one level per ``ageing_s`` of the current Wait (continuous)."""
+    def has_precedence(self, robot: str, over: str) -> bool:
+        """``robot`` has waited ``fair_wait_s`` for ``over``, and ``over`` got its current task
+        after that Wait began."""
+        y, x = self._slots[robot], self._slots[over]
+        f = self.cfg.fair_wait_s
+        return (
+            y.waiting is not None
+            and f > 0.0
+            and over in y.waiting.waiting_for
+            and self._now - y.wait_t0 >= f
+            and y.wait_t0 < x.task_t0
+        )
+
+    def rank(self, robot: str) -> tuple[int, int, str]:
+        """Order for yielding (larger stays): precedence over any other robot, then the
+        fixed priority, then the name."""
         s = self._slots[robot]
-        if s.waiting is None or self.cfg.ageing_s <= 0.0:
-            return float(s.priority)
-        return float(s.priority) + max(0.0, self._now - s.wait_t0) / self.cfg.ageing_s
+        prec = any(self.has_precedence(robot, o) for o in self._slots if o != robot)
+        return (int(prec), s.priority, robot)
 
     def bodies_near(self, robot: str, distance_m: float) -> list[str]:
         """Other robots whose bodies are within about ``distance_m`` of this robot's body
@@ -551,9 +574,7 @@ class MotionCoordinator:
                     f"(conflict with {o.name} persists)",
                 )
 
-        order = sorted(
-            self._order, key=lambda n: (-self.effective_priority(n), -self._slots[n].priority, n)
-        )
+        order = self._order
         for name in order:
             s = self._slots[name]
             if s.park_requested:
@@ -666,8 +687,10 @@ class MotionCoordinator:
                 reason = reason or WaitReason.RESERVED
                 continue
             if (
-                (self.effective_priority(oname), o.priority)
-                > (self.effective_priority(s.name), s.priority)
+                (
+                    self.has_precedence(oname, s.name)
+                    or (o.priority > s.priority and not self.has_precedence(s.name, oname))
+                )
                 and o.waiting is not None
                 and o.pending_volume is not None
                 and np.any(vol & o.pending_volume)
@@ -833,7 +856,7 @@ class MotionCoordinator:
             # members that wait for it; if it cannot (or that changes nothing), the next one
             candidates = sorted(
                 (self._slots[n] for n in cyc if not self._slots[n].in_bundle),
-                key=lambda s: (self.effective_priority(s.name), s.priority, s.name),
+                key=lambda s: self.rank(s.name),
             )
             tried: list[bool | None] = []
             for victim in candidates:

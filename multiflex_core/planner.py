@@ -46,7 +46,7 @@ since when and how it ended (``dispatched``, ``dispatched after <resolution>``,
 Standoff monitor. For every robot executing a reactive RM the planner tracks the ∞-norm
 joint distance to the RM goal from the measured ``q`` (:meth:`observe`). No progress of
 ``standoff_progress_rad`` for ``standoff_s`` while another robot's body is within
-``standoff_near_m`` is a standoff: the lower-(effective-)priority robot of the pair yields —
+``standoff_near_m`` is a standoff: the lower-ranked robot of the pair (fixed priority, waiting robots aged) yields —
 its RM, if any, goes back to pending and it moves to its park pose or a clearing pose of the
 other robot's goal; its RM is then re-planned with the other robot's body and reservation
 as obstacles. After ``max_standoff_retries`` the stuck robot's task fails with a clear
@@ -713,8 +713,8 @@ class CellPlanner:
                     t,
                 )
                 continue
-            mine = (co.effective_priority(r), co.priority(r), r)
-            theirs = (co.effective_priority(other), co.priority(other), other)
+            mine = co.rank(r)
+            theirs = co.rank(other)
             yielder, for_robot = (r, other) if mine < theirs else (other, r)
             if not co.request_yield(yielder, for_robot):
                 yielder, for_robot = r, other

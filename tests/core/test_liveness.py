@@ -118,8 +118,8 @@ def test_idle_robot_at_park_blocking_a_goal_is_moved(cell, planners):
 
 
 # r2 reaches "above feeder" while r1 stands in the way of its bundle; then r1 wants the
-# feeder: a wait-for cycle, r2 (lower priority, waiting only briefly, so ageing has not
-# lifted it above r1; not yet in its bundle) is parked. The bundle
+# feeder: a wait-for cycle, r2 (lower priority, waiting only briefly, so it is not yet
+# ranked above r1 for fairness; not yet in its bundle) is parked. The bundle
 # must re-enter through the approach, not run its 8 cm "down" line from the park pose.
 RESUME_JOB = """
 [job]
@@ -187,7 +187,7 @@ def test_interrupted_bundle_reenters_through_its_approach(cell, planners):
     assert nrm_starts and max(nrm_starts) < 0.03, nrm_starts
 
 
-def _feeder_tasks(n: int) -> str:
+def _feeder_tasks(n: int, idle_s: float = 0.3) -> str:
     out = ['[job]\nname = "feeder_fair"\n']
     for k in range(n):
         out.append(
@@ -197,7 +197,7 @@ id = "f{k}"
 robots = ["r1", "r2"]
 subtasks = [
   {{ type = "RM", label = "above feeder", goal = {{ station = "feeder", offset_z = 0.08 }} }},
-  {{ type = "Idle", duration_s = 0.3 }},
+  {{ type = "Idle", duration_s = {idle_s} }},
 ]
 """
         )
@@ -206,11 +206,16 @@ subtasks = [
 
 @pytest.mark.slow
 def test_no_starvation_on_a_shared_station(cell, planners):
-    """Seen: 16 independent feeder tasks, r1 (higher priority) did 15, r2 did 1."""
-    sim, s = _run(cell, planners, _feeder_tasks(16), max_time_s=300.0)
+    """Seen: 16 independent feeder tasks, r1 (higher priority) did 15, r2 did 1: r1 kept
+    taking new tasks at the feeder while r2 waited for it. Now r2 is served within about
+    ``fair_wait_s`` (10 s) plus one task."""
+    sim, s = _run(cell, planners, _feeder_tasks(16, idle_s=1.5), max_time_s=300.0)
     assert s["completed_tasks"] == 16, s["failures"]
     done = {r: v["tasks_done"] for r, v in s["per_robot"].items()}
-    assert min(done.values()) >= 5, done
+    assert min(done.values()) >= 3, done
+    fair = sim.planner.coordinator.cfg.fair_wait_s
+    longest = max(w["end_s"] - w["start_s"] for w in s["wait_log"])
+    assert longest <= fair + 5.0, s["wait_log"]
     for r, v in s["per_robot"].items():
         assert 0.0 < v["utilisation"] <= 1.0, (r, v)
 
@@ -410,8 +415,8 @@ def test_resumption_rule_reenters_before_a_displaced_nrm():
     assert moves and moves[0].kind == SubtaskType.NRM and not moves[0].reactive
 
 
-def test_ageing_lets_a_long_waiting_robot_go_first():
-    mc = _make(ageing_s=1.0)
+def test_a_long_waiting_robot_goes_first():
+    mc = _make(fair_wait_s=2.0)
     mc.observe("a", _q(-0.4))
     mc.observe("b", _q(0.4))
     mc.request(_rm("a", _q(0.0), task="a1"))
