@@ -1480,8 +1480,10 @@ class LocalPlanner:
                 r.update(self.q[i])
                 self._caps[i][:] = r.capsules_cached()
             for i in range(self.n):
-                self._rows(i)
+                n, _ = self._rows(i)
                 self._min_distance_only(i)
+                b = self._buf[i]
+                _rows_binding(n, b.G, b.h, b.dq_next)  # (only called when rows exist)
         finally:
             self.cfg = saved
             self.relaxed_rows = relaxed

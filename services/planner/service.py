@@ -557,7 +557,57 @@ class PlannerService:
         else:
             self._planners = planners
             log.info("Global Planners ready in %.1f s", self.clock.now() - t0)
+            t1 = self.clock.now()
+            try:
+                await self._core(self._warm_up)
+                log.info("planning warmed up in %.2f s", self.clock.now() - t1)
+            except Exception:  # a warm-up is an optimisation: never fatal
+                log.exception("planning warm-up failed (the first job may be slower)")
         self._planners_ready.set()
+
+    def _warm_up(self) -> None:
+        """Run the planning code paths once on a dry job, before the first real one.
+
+        Numba loads a compiled kernel the first time it is called; each load costs a few MB
+        and milliseconds. Without this the planner's first job that needed a wait, an NRM
+        swept volume or a goal check loaded them mid-job (measured: +26 MB of RSS in the
+        soak's second job, and a late cycle). The dry job gives every robot an RM to its
+        home, an NRM back and forth and an Idle; its commands are completed at once, so
+        Task Planner, Resolver, Motion Coordinator (goal, swept and body volumes, roadmap
+        queries) and the liveness estimate all run. Nothing is published.
+        """
+        from multiflex_core.cell import CellInfoView
+        from multiflex_core.tasks import parse_job
+
+        cell = self.cell
+        tasks = []
+        for r in self.robots:
+            home = [float(v) for v in cell.robot(r).home_deg]
+            near = [h + (2.0 if k == 0 else 0.0) for k, h in enumerate(home)]
+            tasks.append(
+                {
+                    "id": f"warm_{r}",
+                    "robots": [r],
+                    "subtasks": [
+                        {"type": "RM", "goal": {"joints_deg": home}},
+                        {"type": "NRM", "waypoints_deg": [near, home]},
+                        {"type": "Idle", "duration_s": 0.1},
+                    ],
+                }
+            )
+        spec = parse_job({"job": {"name": "warm-up"}, "tasks": tasks}, CellInfoView(cell))
+        cp = self._make_cell_planner(spec)
+        t = 0.0
+        for _ in range(40):
+            for r in self.robots:
+                cp.observe(r, cell.robot(r).home_q(), False)
+            for c in cp.cycle(t):
+                if not c.waiting:
+                    cp.on_done(c.robot, c.seq, t)
+            t += self.cycle_s
+            if cp.complete:
+                break
+        cp.summary(t)
 
     # ------------------------------------------------------------------ journal / restart
 
