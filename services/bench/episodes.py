@@ -52,7 +52,8 @@ REF_DURATION_S = {1.0: (0.2, 0.35), 4.0: (0.5, 0.9), 16.0: (1.5, 2.5)}
 #: tasks of a generated job per period (a 1 ms job episode is one reactive-motion task:
 #: 1 ms costs 16x the wall time of 16 ms per virtual second)
 JOB_TASKS = {1.0: (1, 1), 4.0: (1, 2), 16.0: (1, 2)}
-STALL_S = 4.0  #: no task or sub-task changed state for this long: stalled [s]
+STALL_S = 10.0  #: no task or sub-task changed state for this long: stalled [s] (a Wait, a clearing
+#: move and the re-entry into the same sub-task take several seconds; 4 s flagged such resolutions)
 
 
 # --------------------------------------------------------------------------- identity
