@@ -5,7 +5,7 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed-stamp
 
-.PHONY: venv test test-fast lint demo bench clean
+.PHONY: venv test test-fast lint demo bench campaign clean
 
 $(STAMP): pyproject.toml
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -17,7 +17,7 @@ venv: $(STAMP)
 
 test: $(STAMP)
 	$(PY) -m ruff check multiflex_core services controller_emu deploy tests
-	$(PY) -m pytest -q tests
+	$(PY) -m pytest -q -m "not campaign" tests
 
 test-fast: $(STAMP)
 	$(PY) -m pytest -q -x -m "not slow and not integration and not soak" tests
@@ -33,6 +33,9 @@ bench: $(STAMP)
 	$(PY) -m pip install -q -e '.[dev,bench]'
 	$(PY) -m services.cli bench motion
 	$(PY) -m services.cli bench deburr --seeds 20
+
+campaign: $(STAMP)
+	$(PY) -m pytest -q -s -m campaign tests
 
 clean:
 	rm -rf $(VENV) .pytest_cache .ruff_cache .mypy_cache

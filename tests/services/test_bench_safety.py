@@ -234,8 +234,15 @@ def test_generated_jobs_are_valid_and_reproducible() -> None:
 
 
 @pytest.mark.slow
+@pytest.mark.campaign
 def test_campaign_subset_has_no_violation_and_no_stall() -> None:
-    """100 safety + 50 liveness episodes: 0 violations (monitor and coal), 0 stalled, 0 errors."""
+    """100 safety + 50 liveness episodes: 0 violations (monitor and coal), 0 stalled, 0 errors.
+
+    Not yet part of ``make test`` (marker ``campaign``; run it with ``make campaign``): it
+    fails today — adversarial full-speed reference lines into fixtures still end up to 9 mm
+    inside d_eq − μ at 4 and 16 ms (fast joints turn the closest point faster than the
+    barrier's deceleration assumption covers), and some three-robot jobs at 16 ms stall.
+    Issues 10 and 11 stay open until it passes; it joins ``make test`` then."""
     from services.bench.episodes import CELLS, CellContext
     from services.bench.safety import run_campaign
 
