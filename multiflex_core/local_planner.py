@@ -67,7 +67,11 @@ Per period k and robot i (period T):
    gets back under it. The distance to every object therefore stays ≥ d_eq − μ, with μ
    covering the linearisation error of one period; the adversarial tests
    (``tests/core/test_local_planner_safety.py``) check it at 1, 4 and 16 ms, with the QP
-   feasible throughout (``_relax_rows`` keeps it feasible by construction).
+   feasible throughout (``_relax_rows`` keeps it feasible by construction). *Known gap*:
+   the argument does not bound the normal acceleration the motion itself produces (J̇q̇
+   and the turning d̂, ~|q̇|²·L); with joints at 4–5 rad/s that exceeds a, and the
+   randomized campaign (``multiflex bench safety``) still finds full-speed lines into
+   fixtures ending up to 9 mm inside d_eq − μ at 4 and 16 ms (``deploy/safety.md``).
 
    *Oscillation* (``counters()["oscillations"]``): a reactive motion whose distance to
    its goal (∞-norm) rises by more than ``oscillation_rad`` above its last local minimum
