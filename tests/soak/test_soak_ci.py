@@ -2,7 +2,7 @@
 
 The whole stack runs under the supervisor (controller emulators at SCHED_FIFO 70 with the
 recording tap, the cell monitor, the planner, the RT local planner); the soak job
-(reactive tours and a shared station) is submitted over Zenoh back to back for the whole
+(reactive tours through the camera stations, crossing routes, a shared station) is submitted over Zenoh back to back for the whole
 duration. Asserted — the functional invariants, which must hold on a loaded machine:
 
 * 0 watchdog trips, 0 setpoints lost (sequence gaps) and 0 out of order at the
