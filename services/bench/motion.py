@@ -511,6 +511,8 @@ def _run_cycles(cell: CellConfig, cycles: int, record_qp: bool, timed: bool) -> 
         lp.resync(i, homes[i])
     inp = LocalPlannerInput.zeros(n)
     out = LocalPlannerOutput.zeros(n)
+    for i in range(n):
+        inp.q[i] = homes[i]
     total = _WARMUP_CYCLES + cycles
     times = np.zeros(total, dtype=np.int64)
     cpu = np.zeros(total, dtype=np.int64)
@@ -549,6 +551,10 @@ def _run_cycles(cell: CellConfig, cycles: int, record_qp: bool, timed: bool) -> 
                 lp.update(inp, out)
             rows[k] = out.n_rows
             dmin[k] = float(out.min_distance.min())
+            # a dead-beat controller: next period's measured state is this period's command
+            # (the local planner's following-error guard compares them)
+            inp.q[:] = out.q_cmd
+            inp.dq[:] = out.dq_cmd
             t += T
     finally:
         if gc_was:

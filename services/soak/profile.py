@@ -133,6 +133,8 @@ def stage_profile(cell_path: Path, period_s: float, cycles: int = 3000) -> dict[
             t = time.perf_counter()
             lp.update(inp, out)
             dt = time.perf_counter() - t
+            inp.q[:] = out.q_cmd  # a dead-beat controller measures the command next period
+            inp.dq[:] = out.dq_cmd
             if k == 49:  # end of the warm-up (caches, lazily loaded kernels)
                 for key in ("kinematics", "distances_rows", "trajectory", "qp"):
                     h[key].reset()
