@@ -260,6 +260,26 @@ def cache_file_name(cell_name: str, robot_name: str, key: str) -> str:
     return f"{cell_name}-{robot_name}-{key[:16]}.npz"
 
 
+def roadmap_config_for(
+    cell: CellConfig, overrides: Mapping[str, Any] | None = None
+) -> RoadmapConfig:
+    """The cell's ``[roadmap]`` table (plus ``overrides``) as a :class:`RoadmapConfig`.
+
+    Unless the cell sets ``margin_m``, roadmap vertices and edges keep ``d_eq + μ`` of the
+    cell's ``[local_planner]`` from the statics: a reactive path then keeps the clearance
+    the local planner and the monitor enforce, and the collision rows guard against
+    deviations from it, not the path itself. With the old 0.01 m a roadmap path could run
+    inside d_eq of a fixture (the CI soak's r2 finger over the wheel at 0.031 m, in three
+    runs of four).
+    """
+    table = dict(cell.roadmap)
+    if "margin_m" not in table:
+        lp = cell.local_planner
+        table["margin_m"] = float(lp.get("d_eq", 0.04)) + float(lp.get("mu", 0.005))
+    table.update(overrides or {})
+    return RoadmapConfig.from_mapping(table, where=f"{cell.name}: [roadmap]")
+
+
 def planners_for_cell(
     cell: CellConfig,
     robots: Sequence[RobotModel] | None = None,
@@ -293,11 +313,7 @@ def planners_for_cell(
     statics = cell.build_statics()
     grid = cell.grid()
     if config is None:
-        table = dict(cell.roadmap)
-        table.update(roadmap_overrides or {})
-        config = GlobalPlannerConfig(
-            roadmap=RoadmapConfig.from_mapping(table, where=f"{cell.name}: [roadmap]")
-        )
+        config = GlobalPlannerConfig(roadmap=roadmap_config_for(cell, roadmap_overrides))
     out: dict[str, GlobalPlanner] = {}
     for model in models:
         name = str(model.name)

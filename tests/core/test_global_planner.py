@@ -182,3 +182,17 @@ def test_cli_build_and_info(tmp_path, capsys):
     assert "r1:" in out and "(from cache)" in out and "r2: not built" in out
     bad = parser.parse_args(["build", str(CELL), "--cache-dir", str(cache), "--robot", "r9"])
     assert cli.run(bad) == 1
+
+
+def test_roadmap_margin_defaults_to_the_clearance_the_local_planner_enforces() -> None:
+    """Reactive paths from the roadmap keep d_eq + μ from the statics unless the cell says
+    otherwise (a path within d_eq of a fixture leaves the barrier no slack)."""
+    from pathlib import Path
+
+    from multiflex_core.cell import load_cell
+    from multiflex_core.global_planner import roadmap_config_for
+
+    cell = load_cell(Path(__file__).resolve().parents[2] / "deploy" / "cells" / "deburr.toml")
+    lp = cell.local_planner
+    assert roadmap_config_for(cell).margin_m == pytest.approx(lp["d_eq"] + lp["mu"])
+    assert roadmap_config_for(cell, {"margin_m": 0.02}).margin_m == pytest.approx(0.02)
