@@ -199,23 +199,22 @@ def run(args: argparse.Namespace) -> int:
             print(f"done in {total:.1f} s")
             return 0
         # info: load only (build nothing): a missing cache is reported, not built
-        from multiflex_core.global_planner import GlobalPlannerConfig, cache_file_name
+        from multiflex_core.global_planner import (
+            GlobalPlannerConfig,
+            cache_file_name,
+            roadmap_config_for,
+        )
         from multiflex_core.roadmap import (
             Roadmap,
             RoadmapCacheError,
-            RoadmapConfig,
             fixed_capsules_of,
             merge_obstacles,
         )
 
         models = cell.build_robots()
         extras = _extra_configs(cell, models) or {}
-        table = dict(cell.roadmap)
-        if args.vertices is not None:
-            table["n_vertices"] = int(args.vertices)
-        cfg = GlobalPlannerConfig(
-            roadmap=RoadmapConfig.from_mapping(table, where=f"{cell.name}: [roadmap]")
-        )
+        over = {} if args.vertices is None else {"n_vertices": int(args.vertices)}
+        cfg = GlobalPlannerConfig(roadmap=roadmap_config_for(cell, over))
         statics = cell.build_statics()
         grid = cell.grid()
         rc = 0

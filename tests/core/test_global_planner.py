@@ -20,7 +20,10 @@ from multiflex_core.voxels import Rasterizer, capsule_levers, occupancy, path_sa
 
 REPO = Path(__file__).resolve().parents[2]
 CELL = REPO / "deploy" / "cells" / "deburr.toml"
-SMALL = {"n_vertices": 300, "k": 8, "seed": 2}
+# a deliberately small roadmap for fast tests; its static margin pinned to the value these
+# tests were written for (the cell default is now d_eq + mu, tested on its own below, and
+# leaves a 300-vertex roadmap too sparse for the random replanning queries here)
+SMALL = {"n_vertices": 300, "k": 8, "seed": 2, "margin_m": 0.01}
 
 
 @pytest.fixture(scope="module")
