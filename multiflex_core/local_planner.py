@@ -405,44 +405,6 @@ def _collect_pairs(
 
 
 @numba.njit(cache=True)
-def _assemble_rows(
-    n: int,
-    buf_d: NDArray[np.float64],
-    buf_n: NDArray[np.float64],
-    buf_dr: NDArray[np.float64],
-    J: NDArray[np.float64],
-    v_r: NDArray[np.float64],
-    alpha: float,
-    d_eq: float,
-    G: NDArray[np.float64],
-    h: NDArray[np.float64],
-) -> None:
-    """Rows ``G q̇ ≤ h`` of the paper's collision constraint for ``n`` collected pairs.
-
-    d̂ = −n, with n the unit normal from the object to the robot's point that the geometry
-    kernels return (well defined at contact and in penetration, unlike the point difference).
-    """
-    max_log = 3.0  # bounds the demanded separation speed when deep inside d_eq
-    for k in range(n):
-        dx = -buf_n[k, 0]
-        dy = -buf_n[k, 1]
-        dz = -buf_n[k, 2]
-        ratio = (buf_dr[k] - buf_d[k]) / (buf_dr[k] - d_eq)
-        lg = math.log(ratio)
-        if lg > max_log:
-            lg = max_log
-        for j in range(6):
-            G[k, j] = dx * J[k, 0, j] + dy * J[k, 1, j] + dz * J[k, 2, j]
-        # the object's velocity counts when it approaches (d̂ᵀv_r < 0), never as credit when it
-        # retreats: both robots react, and one that is given room by the other's retreat
-        # would otherwise close in faster than it can stop when the other stops.
-        vr = dx * v_r[k, 0] + dy * v_r[k, 1] + dz * v_r[k, 2]
-        if vr > 0.0:
-            vr = 0.0
-        h[k] = vr - alpha * lg
-
-
-@numba.njit(cache=True)
 def _relax_rows(
     n: int,
     G: NDArray[np.float64],
@@ -811,7 +773,8 @@ def _scatter_vr_a(
     v_r: NDArray[np.float64],
     a_other: NDArray[np.float64],
 ) -> None:
-    """As :func:`_scatter_vr`, and the other robot's own braking deceleration along d̂:
+    """v_r[k] = J_j(p_k)·q̇_j for the rows whose object is robot ``j`` (in gather order), and
+    the other robot's own braking deceleration along d̂:
     ``a_other[k] = min(a_fix, a_scale·Σ_i |n_kᵀ J_j(p_k)_i|·q̈_max,i)`` (a_scale = β when
     robot j reacts, 0 when its rows are off)."""
     m = 0
@@ -882,27 +845,6 @@ def _gather_src(
                 out_pts[m, c] = buf_pb[k, c]
             m += 1
     return m
-
-
-@numba.njit(cache=True)
-def _scatter_vr(
-    n: int,
-    buf_src: NDArray[np.int64],
-    j: int,
-    Jo: NDArray[np.float64],
-    dq_j: NDArray[np.float64],
-    v_r: NDArray[np.float64],
-) -> None:
-    """v_r[k] = J_j(p_k) · q̇_j for the rows whose object is robot ``j`` (in gather order)."""
-    m = 0
-    for k in range(n):
-        if buf_src[k] == j:
-            for c in range(3):
-                acc = 0.0
-                for i in range(6):
-                    acc += Jo[m, c, i] * dq_j[i]
-                v_r[k, c] = acc
-            m += 1
 
 
 @dataclass(slots=True)
@@ -1249,10 +1191,10 @@ class LocalPlanner:
                 if sp < s:
                     s = sp
                 b.slow_closing += 1
-            if (
-                cfg.follow_tol_rad > 0.0
-                and self.follow_dev[i] > cfg.follow_tol_rad + 0.5 * self.T * float(np.max(np.abs(dq)))
-            ):
+            dev = self.follow_dev[i]
+            tol = cfg.follow_tol_rad
+            # (the cheap test first: the speed term allocates, and is only needed past tol)
+            if tol > 0.0 and dev > tol and dev > tol + 0.5 * self.T * float(np.max(np.abs(dq))):
                 # the robot fell behind its commands: hold the reference, brake the command
                 s = 0.0
                 b.q_d[:] = q
