@@ -407,6 +407,7 @@ def _collect_pairs(
 @numba.njit(cache=True)
 def _relax_rows(
     n: int,
+    src: NDArray[np.int64],
     G: NDArray[np.float64],
     h: NDArray[np.float64],
     q: NDArray[np.float64],
@@ -440,13 +441,25 @@ def _relax_rows(
     response at any period T — never for less than joint-wise braking and never for
     more than ``x_r`` gives. ``x_r`` satisfies every row at once and lies in the box, so
     the QP is always feasible. Rows that ``x_b`` satisfies are unchanged; with
-    ``λ = 0`` this is the old braking relaxation. ``work``: (4, 6) scratch (no
+    ``λ = 0`` this is the old braking relaxation. ``work``: (5, 6) scratch (no
     allocation). Returns the number of rows relaxed.
+
+    ``x_b`` is joint-wise full braking or, when it violates the rows less, the
+    proportional stop ``q̇·(1 − T/t_s)`` (``t_s = max_j |q̇_j|/q̈_max,j``) the static rows'
+    joint-line stop barrier is built on, when that violates the static rows (``src < 0``)
+    less and the robot–robot rows no more (``work`` row 4).
     """
     xb = work[0]
     xr = work[1]
     lo = work[2]
     hi = work[3]
+    xp = work[4]
+    t_s = 0.0  # proportional stop: every joint braked in proportion to its velocity
+    for j in range(6):
+        tj = abs(dq[j]) / ddq_max[j]
+        if tj > t_s:
+            t_s = tj
+    keep = 1.0 - T / t_s if t_s > T else 0.0
     for j in range(6):
         a = ddq_max[j] * T
         v = dq[j]
@@ -458,7 +471,36 @@ def _relax_rows(
         hi[j] = hj
         x = v - (a if v > a else (-a if v < -a else v))
         xb[j] = lj if x < lj else (hj if x > hj else x)
+        x = v * keep
+        xp[j] = lj if x < lj else (hj if x > hj else x)
         xr[j] = 0.0  # escape direction c
+    # brake along the joint line (the static rows' stop) when it violates the static rows
+    # less and the robot-robot rows no more
+    vb = 0.0
+    vp = 0.0
+    vb_rr = 0.0
+    vp_rr = 0.0
+    for k in range(n):
+        gb = 0.0
+        gp = 0.0
+        for j in range(6):
+            gb += G[k, j] * xb[j]
+            gp += G[k, j] * xp[j]
+        eb = gb + margin - h[k]
+        ep = gp + margin - h[k]
+        if src[k] < 0:
+            if eb > 0.0:
+                vb += eb
+            if ep > 0.0:
+                vp += ep
+        else:
+            if eb > 0.0:
+                vb_rr += eb
+            if ep > 0.0:
+                vp_rr += ep
+    if vp < vb and vp_rr <= vb_rr:
+        for j in range(6):
+            xb[j] = xp[j]
     n_viol = 0
     for k in range(n):
         g = 0.0
@@ -569,6 +611,9 @@ def _collect_pairs_barrier(
     D: NDArray[np.float64],
     D_prev: NDArray[np.float64],
     prev_ok: bool,
+    D_prev2: NDArray[np.float64],
+    prev2_ok: bool,
+    stop_s: float,
     PA: NDArray[np.float64],
     PB: NDArray[np.float64],
     NN: NDArray[np.float64],
@@ -600,11 +645,16 @@ def _collect_pairs_barrier(
     ``c = (D_prev − D)/T`` (``c_unknown`` when there is no previous distance), plus
     ``c_slack`` (how much it can grow until the next command takes effect); the pair is
     collected when ``D < d_act = max(d_react, d_eq + c·τ + c²/(2·a_act))`` — the braking
-    distance at ``a_act`` plus τ of latency. When more pairs qualify than the buffer holds,
+    distance at ``a_act`` plus τ of latency. With a stop horizon ``stop_s = S > 0`` (the
+    static pairs' joint-line stop barrier, :func:`_assemble_barrier_rows`) the braking
+    distance is the stop's instead, ``c·S + ½·δ·S²``, with δ ≥ 0 the closing acceleration
+    from the last two distance rates (``D_prev2``, when ``prev2_ok``; it includes the drift
+    of a curving path). When more pairs qualify than the buffer holds,
     it keeps the most urgent ones: the smallest time to d_eq, ``(D − d_eq)/(c + c_min)``
     (``buf_act``); ``buf_dr`` is the log barrier's d_react. Copies
-    ``D`` into ``D_prev`` (every entry) for the next period. Returns the new count and the
-    smallest distance of all (active) pairs.
+    ``D`` into ``D_prev`` (and, with a stop horizon, ``D_prev`` into ``D_prev2``; every
+    entry) for the next period. Returns the new count and the smallest distance of all
+    (active) pairs.
     """
     cap = buf_d.shape[0]
     dmin = np.inf
@@ -615,20 +665,32 @@ def _collect_pairs_barrier(
             d = D[a, b]
             dp = D_prev[a, b]
             D_prev[a, b] = d
+            dp2 = np.inf
+            if stop_s > 0.0:
+                dp2 = D_prev2[a, b]
+                D_prev2[a, b] = dp
             if not (active_a[a] and active_b[b]):
                 continue
             if d < dmin:
                 dmin = d
             if not np.isfinite(d):
                 continue
+            acc = 0.0
             if prev_ok and np.isfinite(dp):
                 c = (dp - d) * inv_T
+                if prev2_ok and np.isfinite(dp2):
+                    acc = (c - (dp2 - dp) * inv_T) * inv_T
+                    if acc < 0.0:
+                        acc = 0.0
                 if c < 0.0:
                     c = 0.0
             else:
                 c = c_unknown
             c += c_slack
-            d_act = d_eq + c * tau + 0.5 * c * c / a_act
+            if stop_s > 0.0:
+                d_act = d_eq + c * stop_s + 0.5 * acc * stop_s * stop_s
+            else:
+                d_act = d_eq + c * tau + 0.5 * c * c / a_act
             if d_act < d_react:
                 d_act = d_react
             if d >= d_act:
@@ -685,6 +747,9 @@ def _assemble_barrier_rows(
     beta: float,
     tau: float,
     T: float,
+    drift: NDArray[np.float64],
+    stop_s: float,
+    t_stop: float,
     G: NDArray[np.float64],
     h: NDArray[np.float64],
 ) -> int:
@@ -704,12 +769,28 @@ def _assemble_barrier_rows(
     that speed for τ (half a period of discrete stepping plus the latency) and then
     decelerates at ``a`` along d̂. ``a = min(a_fix, β·Σ_j|g_j|·q̈_max,j)`` (this robot),
     plus the other robot's own part ``a_other[k]`` (0 for a static object or a robot whose
-    rows are off): never more than the QP box can give along d̂, so once on the braking
+    rows are off) in proportion to its share of the closing speed, ``c_j/(c_i + c_j)``
+    (its braking removes only the closing speed it contributes; stopping both robots takes
+    ``c_i²/2a_i + c_j²/2a_j``, which this bounds): never more than the QP box can give along d̂, so once on the braking
     curve the row stays reachable from one period to the next (each period asks for at
     most ``a·T`` less closing speed). Pairs beyond d_react whose closing speed cannot
     exceed B next period even at full joint acceleration (``g·q̇ + Σ|g_j| q̈_max,j T``)
     cannot bind: they are dropped. Rows are compacted in place (``buf_d``, ``buf_n``,
     ``buf_src``, ``v_r`` follow); returns the number of rows.
+
+    Static pairs (``buf_src < 0``) use the *joint-line stop barrier* instead of B: the
+    robot must be able to stop along the straight joint-space line of its next velocity,
+    braking every joint in proportion (``q̇(t) = q̇'(1 − t/t_s)``, which the box always
+    allows; ``t_s ≤ t_stop`` = this period's ``max_j |q̇_j|/q̈_max,j`` + T), and end that
+    stop outside d_eq. The stop covers ``q̇'·S`` in joint space (``S = stop_s = τ +
+    t_stop/2``), and the distance along it is, to second order,
+    ``d − S·g·q̇' − ½·S²·δ`` with ``δ = d̂ᵀJ̇q̇`` the drift acceleration of the robot's
+    point (``drift[k]``, at this period's q̇: how the joint line curves towards the
+    object). So ``B_s = (d − d_eq − ½·S²·max(δ, 0)) / S``. All static rows share one
+    braking manoeuvre, so the proportional stop satisfies them all at once (a per-row
+    braking direction, as B assumes, can ask for joint accelerations no box gives when
+    two capsules close on a fixture together); the log barrier's reach is that stop's,
+    ``c_k·(1 − T/t_stop)``.
     """
     max_log = 3.0  # bounds the demanded separation speed when deep inside d_eq
     m = 0
@@ -730,9 +811,25 @@ def _assemble_barrier_rows(
         a = beta * ga
         if a > a_fix:
             a = a_fix
-        a += a_other[k]
+        # the other robot's braking helps only with the closing speed it contributes: a
+        # robot standing still (or retreating) gives no braking credit
+        ci = gq if gq > 0.0 else 0.0
+        cj = -vr
+        if cj > 0.0:
+            a += a_other[k] * cj / (ci + cj)
         d = buf_d[k]
-        allowed = _braking_speed(d - d_eq, a, tau)
+        static = buf_src[k] < 0
+        if static:
+            e = d - d_eq
+            if e <= 0.0:
+                allowed = 0.0
+            else:
+                dd = dx * drift[k, 0] + dy * drift[k, 1] + dz * drift[k, 2]
+                if dd < 0.0:
+                    dd = 0.0
+                allowed = (e - 0.5 * stop_s * stop_s * dd) / stop_s
+        else:
+            allowed = _braking_speed(d - d_eq, a, tau)
         if d < buf_dr[k]:
             ratio = (buf_dr[k] - d) / (buf_dr[k] - d_eq)
             lg = math.log(ratio)
@@ -741,7 +838,10 @@ def _assemble_barrier_rows(
             lb = -alpha * lg
             # the log barrier never asks for more than a·T less closing speed per period
             # (reachable); the braking curve B stays the upper bound
-            reach = gq - vr - a * T
+            if static:
+                reach = gq - (gq * T / t_stop if gq > 0.0 else 0.0)
+            else:
+                reach = gq - vr - a * T
             if lb < reach:
                 lb = reach
             if lb < allowed:
@@ -813,6 +913,18 @@ def _speed_bounds(
 
 
 @numba.njit(cache=True)
+def _stop_time(dq: NDArray[np.float64], ddq_max: NDArray[np.float64]) -> float:
+    """Time [s] to stop every joint in proportion at the acceleration limits:
+    ``max_j |q̇_j| / q̈_max,j``."""
+    t = 0.0
+    for j in range(dq.shape[0]):
+        tj = abs(dq[j]) / ddq_max[j]
+        if tj > t:
+            t = tj
+    return t
+
+
+@numba.njit(cache=True)
 def _rows_binding(
     n: int, G: NDArray[np.float64], h: NDArray[np.float64], v: NDArray[np.float64]
 ) -> int:
@@ -874,7 +986,10 @@ class _RobotBuffers:
     buf_act: NDArray[np.float64]  # per collected pair: its activation distance [m]
     a_other: NDArray[np.float64]  # per row: the other robot's braking deceleration along d̂
     D_static_prev: NDArray[np.float64]  # last period's static distances (closing speed)
+    D_static_prev2: NDArray[np.float64]  # the period before's (closing acceleration)
+    drift: NDArray[np.float64]  # per row: the robot point's drift acceleration J̇q̇ [m/s²]
     prev_ok_static: bool = False  # D_static_prev holds last period's distances
+    prev2_ok_static: bool = False  # D_static_prev2 holds the distances of the period before
     prev_ok_rr: bool = False  # the robot-robot D_prev buffers hold last period's distances
     tau: float = 0.0
     d_robot: float = np.inf  # distance to the nearest other robot, last period [m]
@@ -895,7 +1010,7 @@ class _RobotBuffers:
     slow_closing: int = 0  # periods the reference was slowed by speed and separation
     extra: dict[str, float] = field(default_factory=dict)
     # _relax_rows scratch (allocated once, with the buffers)
-    relax_work: NDArray[np.float64] = field(default_factory=lambda: np.zeros((4, 6)))
+    relax_work: NDArray[np.float64] = field(default_factory=lambda: np.zeros((5, 6)))
 
 
 class LocalPlanner:
@@ -972,6 +1087,8 @@ class LocalPlanner:
                     buf_act=np.zeros(cap),
                     a_other=np.zeros(cap),
                     D_static_prev=np.full((nc, max(n_static, 1)), np.inf),
+                    D_static_prev2=np.full((nc, max(n_static, 1)), np.inf),
+                    drift=np.zeros((cap, 3)),
                 )
             )
         # robot-robot pair buffers, one per ordered pair (i, j), i != j
@@ -1035,6 +1152,7 @@ class LocalPlanner:
         b.plan = None
         b.phase = int(RobotPhase.HOLD)
         b.prev_ok_static = False
+        b.prev2_ok_static = False
         b.prev_ok_rr = False
         self._cmd_hist[i] = self.q[i]
         self.synced[i] = True
@@ -1306,6 +1424,10 @@ class LocalPlanner:
         tau = (0.5 + cfg.barrier_latency_periods) * T
         a_fix = cfg.barrier_decel_mps2
         v_i, acc_i = _speed_bounds(self._lever[i], self.dq[i], r.ddq_max)
+        # the joint-line stop of the static rows: time to stop every joint in proportion
+        # (this period's, + T for what the next command can add), and the distance it covers
+        t_stop = _stop_time(self.dq[i], r.ddq_max) + T
+        stop_s = tau + 0.5 * t_stop
         for j in range(self.n):
             if j == i:
                 continue
@@ -1313,8 +1435,9 @@ class LocalPlanner:
             rj = self.robots[j]
             self._pair_cc(caps, r.capsule_radius, self._caps[j], rj.capsule_radius, D, PA, PB, NN)
             v_j, acc_j = _speed_bounds(self._lever[j], self.dq[j], rj.ddq_max)
+            Dp = self._rr_prev[(i, j)]
             n, dm = _collect_pairs_barrier(
-                D, self._rr_prev[(i, j)], b.prev_ok_rr, PA, PB, NN, b.active_moving, rj.capsule_active,
+                D, Dp, b.prev_ok_rr, Dp, False, 0.0, PA, PB, NN, b.active_moving, rj.capsule_active,
                 cfg.d_react, cfg.d_eq, 1.5 * T * (acc_i + acc_j), v_i + v_j, 0.05, a_fix, tau, T, j,
                 b.buf_d, b.buf_pa, b.buf_pb, b.buf_n, b.buf_dr, b.buf_act, b.buf_cap, b.buf_ocap,
                 b.buf_src, n,
@@ -1335,11 +1458,12 @@ class LocalPlanner:
             # structural pairs (always within d_react, e.g. the turret over its table) are masked
             np.copyto(b.D_static, np.inf, where=self._structural[i])
             n, dm = _collect_pairs_barrier(
-                b.D_static, b.D_static_prev, b.prev_ok_static, b.PA_static, b.PB_static, b.N_static,
-                b.active_moving, self._static_active, cfg.d_react_static, cfg.d_eq, 1.5 * T * acc_i,
-                v_i, 0.05, a_fix, tau, T, -1, b.buf_d, b.buf_pa, b.buf_pb, b.buf_n, b.buf_dr, b.buf_act,
-                b.buf_cap, b.buf_ocap, b.buf_src, n,
+                b.D_static, b.D_static_prev, b.prev_ok_static, b.D_static_prev2, b.prev2_ok_static,
+                stop_s, b.PA_static, b.PB_static, b.N_static, b.active_moving, self._static_active,
+                cfg.d_react_static, cfg.d_eq, 1.5 * T * acc_i, v_i, 0.05, a_fix, tau, T, -1, b.buf_d,
+                b.buf_pa, b.buf_pb, b.buf_n, b.buf_dr, b.buf_act, b.buf_cap, b.buf_ocap, b.buf_src, n,
             )  # fmt: skip
+            b.prev2_ok_static = b.prev_ok_static
             b.prev_ok_static = True
             dmin = min(dmin, dm)
         if n == 0:
@@ -1347,6 +1471,7 @@ class LocalPlanner:
         # Jacobians at the robot's points; object velocity (and its own braking along d̂) at
         # the other robot's points
         r.point_jacobians(b.buf_cap[:n], b.buf_pa[:n], b.J[:n])
+        r.point_drift_accelerations(b.buf_cap[:n], b.buf_pa[:n], self.dq[i], b.drift[:n])
         b.v_r[:n] = 0.0
         b.a_other[:n] = 0.0
         beta = cfg.barrier_brake_fraction
@@ -1365,7 +1490,7 @@ class LocalPlanner:
                 )  # fmt: skip
         n = _assemble_barrier_rows(
             n, b.buf_d, b.buf_n, b.buf_dr, b.buf_src, b.J, b.v_r, b.a_other, self.dq[i], r.ddq_max,
-            cfg.alpha, cfg.d_eq, a_fix, beta, tau, T, b.G, b.h,
+            cfg.alpha, cfg.d_eq, a_fix, beta, tau, T, b.drift, stop_s, t_stop, b.G, b.h,
         )  # fmt: skip
         if n == 0:
             return 0, dmin
@@ -1373,7 +1498,7 @@ class LocalPlanner:
             n, b.buf_src, b.buf_d, b.G, self.dq[i], b.buf_n, b.v_r, cfg.d_eq, cfg.brake_decel_mps2
         )
         self.relaxed_rows += _relax_rows(
-            n, b.G, b.h, self.q[i], self.dq[i], r.q_min, r.q_max, r.dq_max, r.ddq_max, T, 1e-6,
+            n, b.buf_src, b.G, b.h, self.q[i], self.dq[i], r.q_min, r.q_max, r.dq_max, r.ddq_max, T, 1e-6,
             cfg.escape_decel, b.relax_work,
         )  # fmt: skip
         return n, dmin
@@ -1401,6 +1526,7 @@ class LocalPlanner:
         b.d_robot = dmin
         b.prev_ok_rr = False  # no closing-speed history while the rows are off
         b.prev_ok_static = False
+        b.prev2_ok_static = False
         return dmin
 
     # ------------------------------------------------------------------ start-up

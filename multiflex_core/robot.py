@@ -258,6 +258,69 @@ def _point_jacobians_kernel(
 
 
 @numba.njit(cache=True, fastmath=False)
+def _point_drift_kernel(
+    J: FloatArray,
+    ncols: NDArray[np.int64],
+    capsule_idx: NDArray[np.int64],
+    points: FloatArray,
+    dq: FloatArray,
+    out: FloatArray,
+) -> None:  # pragma: no cover - compiled
+    """Drift accelerations ``J̇(q, q̇)·q̇`` of world points attached to capsule links.
+
+    The acceleration each point would have at ``q̈ = 0``: the part of its acceleration the
+    joint accelerations do not control (centripetal and Coriolis terms). With the joint
+    twists ``S_k`` (columns of the world spatial Jacobian, [v at the world origin; ω]) of
+    the supporting joints, the link's spatial velocity is ``V = Σ_k S_k q̇_k``, each twist
+    moves with its parent body (``Ṡ_k = V_{<k} ×ₘ S_k``, the motion cross product), so the
+    spatial acceleration is ``A = Σ_k (V_{<k} ×ₘ S_k) q̇_k`` and the point's classical
+    acceleration is ``A_v + A_ω × p + ω × (V_v + ω × p)``.
+
+    Args:
+        J, ncols, capsule_idx, points: as :func:`_point_jacobians_kernel`.
+        dq: (nv,) joint velocities [rad/s].
+        out: (m, 3) written [m/s²].
+    """
+    for i in range(capsule_idx.shape[0]):
+        nc = ncols[capsule_idx[i]]
+        wvx = wvy = wvz = 0.0  # V_v (linear part at the world origin)
+        wwx = wwy = wwz = 0.0  # V_ω
+        avx = avy = avz = 0.0  # A_v
+        awx = awy = awz = 0.0  # A_ω
+        for k in range(nc):
+            sv0 = J[0, k]
+            sv1 = J[1, k]
+            sv2 = J[2, k]
+            sw0 = J[3, k]
+            sw1 = J[4, k]
+            sw2 = J[5, k]
+            qd = dq[k]
+            # (V ×ₘ S) = (V_ω × S_v + V_v × S_ω,  V_ω × S_ω)
+            avx += (wwy * sv2 - wwz * sv1 + wvy * sw2 - wvz * sw1) * qd
+            avy += (wwz * sv0 - wwx * sv2 + wvz * sw0 - wvx * sw2) * qd
+            avz += (wwx * sv1 - wwy * sv0 + wvx * sw1 - wvy * sw0) * qd
+            awx += (wwy * sw2 - wwz * sw1) * qd
+            awy += (wwz * sw0 - wwx * sw2) * qd
+            awz += (wwx * sw1 - wwy * sw0) * qd
+            wvx += sv0 * qd
+            wvy += sv1 * qd
+            wvz += sv2 * qd
+            wwx += sw0 * qd
+            wwy += sw1 * qd
+            wwz += sw2 * qd
+        px = points[i, 0]
+        py = points[i, 1]
+        pz = points[i, 2]
+        # point velocity v_p = V_v + ω × p
+        vx = wvx + wwy * pz - wwz * py
+        vy = wvy + wwz * px - wwx * pz
+        vz = wvz + wwx * py - wwy * px
+        out[i, 0] = avx + awy * pz - awz * py + wwy * vz - wwz * vy
+        out[i, 1] = avy + awz * px - awx * pz + wwz * vx - wwx * vz
+        out[i, 2] = avz + awx * py - awy * px + wwx * vy - wwy * vx
+
+
+@numba.njit(cache=True, fastmath=False)
 def _point_jacobian_kernel(
     J: FloatArray, nc: int, point: FloatArray, out: FloatArray
 ) -> None:  # pragma: no cover - compiled
@@ -1371,6 +1434,27 @@ class RobotModel:
             out: (m, 3, 6) float64, written.
         """
         _point_jacobians_kernel(self._J, self._cap_ncols, capsule_idx, points, out)
+
+    def point_drift_accelerations(
+        self,
+        capsule_idx: NDArray[np.int64],
+        points: NDArray[np.float64],
+        dq: NDArray[np.float64],
+        out: NDArray[np.float64],
+    ) -> None:
+        """Drift accelerations ``J̇q̇`` [m/s²] of world points on capsule links at velocity ``dq``.
+
+        Evaluated at the q of the last update(): the acceleration each point has when the
+        joints keep their velocity (``q̈ = 0``) — how a joint-space straight line curves in
+        Cartesian space. Hot path, no allocation.
+
+        Args:
+            capsule_idx: (m,) int64 capsule indices (not checked).
+            points: (m, 3) float64 world points [m].
+            dq: (6,) float64 joint velocities [rad/s].
+            out: (m, 3) float64, written.
+        """
+        _point_drift_kernel(self._J, self._cap_ncols, capsule_idx, points, dq, out)
 
     def jacobian_world(self) -> FloatArray:
         """(6, 6) world spatial Jacobian of the last update() (read-only by convention).

@@ -237,7 +237,7 @@ def test_relaxation_keeps_the_qp_feasible_and_decelerates_along_the_row(cell):
     T = cfg.period_s
     qp = LocalQP(cfg.qp_config(), r.q_min, r.q_max, r.dq_max, r.ddq_max)
     rng = np.random.default_rng(3)
-    work = np.zeros((4, 6))
+    work = np.zeros((5, 6))
     out = np.zeros(6)
     mid = 0.5 * (r.q_min + r.q_max)
     span = 0.5 * (r.q_max - r.q_min)
@@ -249,7 +249,8 @@ def test_relaxation_keeps_the_qp_feasible_and_decelerates_along_the_row(cell):
         G[:n] = rng.normal(size=(n, 6)) * 0.3
         h = np.zeros(cfg.max_rows)
         h[:n] = G[:n] @ dq + rng.uniform(-1.0, 0.2, n)  # most rows violated by braking
-        _relax_rows(n, G, h, q, dq, r.q_min, r.q_max, r.dq_max, r.ddq_max, T, 1e-6,
+        src = rng.choice(np.array([-1, 1], dtype=np.int64), size=cfg.max_rows)  # static / robot rows
+        _relax_rows(n, src, G, h, q, dq, r.q_min, r.q_max, r.dq_max, r.ddq_max, T, 1e-6,
                     cfg.escape_decel_mps2, work)  # fmt: skip
         st = qp.solve(q, dq, q, np.zeros(6), G, h, n, out)
         assert st >= 0, f"relaxed rows infeasible: {QPStatus(st).name}"
@@ -260,7 +261,8 @@ def test_relaxation_keeps_the_qp_feasible_and_decelerates_along_the_row(cell):
     G[0, :2] = [0.3, 0.3 * r.ddq_max[0] / r.ddq_max[1]]  # braking j0 and j1 cancels along G
     h = np.full(cfg.max_rows, 0.0)
     h[0] = -1.0  # the barrier asks for a fast retreat
-    _relax_rows(1, G, h, q, dq, r.q_min, r.q_max, r.dq_max, r.ddq_max, T, 1e-6, cfg.escape_decel_mps2, work)
+    src = np.full(cfg.max_rows, 1, dtype=np.int64)
+    _relax_rows(1, src, G, h, q, dq, r.q_min, r.q_max, r.dq_max, r.ddq_max, T, 1e-6, cfg.escape_decel_mps2, work)
     g_v = float(G[0] @ dq)
     assert h[0] <= g_v - cfg.escape_decel_mps2 * T + 1e-9, "the row must decelerate, not just brake joint-wise"
     st = qp.solve(q, dq, q, np.zeros(6), G, h, 1, out)

@@ -316,6 +316,48 @@ def test_point_jacobians_match_finite_differences(robot_moved: RobotModel) -> No
         r.point_jacobian(r.n_capsules, np.zeros(3))
 
 
+def test_point_drift_accelerations_match_finite_differences(robot_moved: RobotModel) -> None:
+    """J̇q̇ of attached points: the second derivative of the point along q(t) = q + q̇·t."""
+    r = robot_moved
+    rng = np.random.default_rng(11)
+    h = 1e-4
+    worst = 0.0
+    for _ in range(30):
+        q = rng.uniform(r.q_min + 0.1, r.q_max - 0.1)
+        dq = rng.uniform(-3.0, 3.0, 6)
+        r.update(q)
+        caps = r.capsules_cached()
+        m = 6
+        cidx = rng.integers(0, r.n_capsules, size=m).astype(np.int64)
+        t = rng.uniform(0.0, 1.0, size=(m, 1))
+        pts = caps[cidx, 0] + t * (caps[cidx, 1] - caps[cidx, 0]) + rng.normal(0, 0.05, (m, 3))
+        out = np.full((m, 3), np.nan)
+        r.point_drift_accelerations(cidx, pts, dq, out)
+        for i in range(m):
+            link = r.capsule_specs[int(cidx[i])].link
+            X = r.link_pose(link, q)
+            p_link = X[:3, :3].T @ (pts[i] - X[:3, 3])
+
+            def at(
+                s: float,
+                link: str = link,
+                p_link: np.ndarray = p_link,
+                q: np.ndarray = q,
+                dq: np.ndarray = dq,
+            ) -> np.ndarray:
+                Xs = r.link_pose(link, q + dq * s)
+                return Xs[:3, :3] @ p_link + Xs[:3, 3]
+
+            a_fd = (at(h) - 2.0 * at(0.0) + at(-h)) / (h * h)
+            np.testing.assert_allclose(out[i], a_fd, atol=2e-4 * (1.0 + np.abs(a_fd).max()))
+            worst = max(worst, float(np.abs(out[i]).max()))
+    assert worst > 1.0  # the test exercised real centripetal terms, not only zeros
+    base = r.capsule_names.index("base")
+    out = np.full((1, 3), np.nan)
+    r.point_drift_accelerations(np.array([base]), np.ones((1, 3)), np.ones(6), out)
+    np.testing.assert_array_equal(out, 0.0)
+
+
 def test_max_point_speed_bound(robot: RobotModel) -> None:
     r = robot
     r.set_holding(False)

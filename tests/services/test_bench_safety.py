@@ -230,6 +230,34 @@ def test_generated_jobs_are_valid_and_reproducible() -> None:
             assert st1["max_time_s"] > 0 and math.isfinite(st1["max_time_s"])
 
 
+#: reference episodes the campaign found violating, with the cause each exposed (they must
+#: stay clear: the joint-line stop barrier, its drift term, the proportional-stop relaxation
+#: and the other robot's braking credit were each needed for some of them)
+FOUND_BY_THE_CAMPAIGN = (
+    "ref-deburr-4ms-39",  # two capsules closing on a fixture: per-row braking directions conflict
+    "ref-deburr-4ms-1191",  # full-speed line, 2.5 mm clearance: the path's curvature (J̇q̇)
+    "ref-quad-4ms-221",  # -3.6 mm: penetrated
+    "ref-quad-4ms-77",  # relaxation braked joint-wise, the stop barrier needs the proportional stop
+    "ref-deburr-16ms-285",
+    "ref-quad-16ms-773",
+    "ref-tri-16ms-475",
+    "ref-quad-16ms-3422",  # head-on into a robot standing at a fixture: no braking credit for it
+)
+
+
+@pytest.mark.parametrize("episode", FOUND_BY_THE_CAMPAIGN)
+def test_reference_episodes_the_campaign_found_stay_clear(episode: str) -> None:
+    from services.bench import safety
+    from services.bench.episodes import EpisodeSpec, run_episode
+
+    safety._init(str(REPO / ".cache" / "roadmaps"))
+    spec = EpisodeSpec.parse(episode)
+    r = run_episode(safety._ctx(spec.cell), spec)
+    assert r["monitor"]["violations"] == 0, r["monitor"]
+    assert r["coal"]["violations"] == 0, r["coal"]
+    assert r["qp_failures"] == 0
+
+
 # --------------------------------------------------------------------------- the campaign subset
 
 
