@@ -56,7 +56,13 @@ time, never silently:
    blocker's roadmap whose inflated body voxels do not intersect the waiting robot's goal /
    swept volume, reached by a planned path (:meth:`MotionCoordinator._clearing_path`). Its
    own pending request stays pending. A robot is never parked *into* another robot's
-   reservation or pending volume (it stays where it cleared);
+   reservation or pending volume (it stays where it cleared). A clearing move is taken at
+   once only if it is *quick* (nominal duration <= ``quick_clear_s``): a blocker whose only
+   clearing paths are long detours around the waiting robot (a tucked robot next to a
+   station another robot descends to, whose roadmap path winds through 18 vertices and
+   10+ s) first lets the alternative act — the waiting robot retreats to its park pose and the
+   blocker then clears on a direct path, or another member of the wait-for cycle moves —
+   and the slow move is sent only when there is no alternative;
 2. **another allowed robot** — a request whose conflict was resolved ``max_resolutions``
    times and still waits, or that has waited ``wait_timeout_s``, is handed back
    (``CycleReport.handoffs``): the Cell Planner gives the task back to the Task Planner for
@@ -245,6 +251,10 @@ class CoordinatorConfig:
             resolved from (∞-norm) [rad], else a re-entry RM goes first.
         clearing_candidates: roadmap vertices checked (nearest first) for a clearing pose.
         min_move_rad: a clearing pose is at least this far (∞-norm) from where the robot is.
+        quick_clear_s: a clearing move is *quick* if its nominal (LSPB) duration is at most
+            this [s]. Where a resolution has an alternative (the waiting robot retreats first,
+            another member of a wait-for cycle moves), a blocker whose only clearing paths are
+            longer takes the alternative first (module docstring, rung 1); <= 0 disables.
     """
 
     inflate_m: float = 0.05
@@ -259,6 +269,7 @@ class CoordinatorConfig:
     resume_tol_rad: float = 0.02
     clearing_candidates: int = 40
     min_move_rad: float = 0.05
+    quick_clear_s: float = 3.0
 
 
 # Signature of the volume rasterizer: (robot model, path (m,6), extra radius) -> flat voxel ids.
@@ -278,6 +289,8 @@ class _Slot:
     pending_volume: NDArray[np.bool_] | None = None
     active: MotionRequest | None = None  # dispatched, not yet done
     active_seq: int = 0
+    active_path: NDArray[np.float64] | None = None  # the dispatched path of ``active``
+    active_swept: tuple[int, NDArray[np.bool_]] | None = None  # (seq, swept volume), lazily
     reservation: NDArray[np.bool_] | None = None  # held reservation (goal / swept / bundle)
     in_bundle: bool = False
     waiting: WaitInfo | None = None
@@ -290,13 +303,17 @@ class _Slot:
     wait_t0: float = 0.0  # when the current Wait began [s]
     resolutions: int = 0  # conflict resolutions done for the pending request
     resume_req: MotionRequest | None = None  # the request a re-entry RM leads to
+    resume_volume: NDArray[np.bool_] | None = None  # its volume (valid while resume_req is set)
     move_reason: str = ""  # why the current park / clearing move was sent
+    move_goal: NDArray[np.bool_] | None = None  # body at the park / clearing move's end (while parking)
     displaced: bool = False  # held or moved since its pending request was queued
     clear_retry_t: float = -1.0  # no clearing-pose search before this time (after a failed one)
     last_resolution_cycle: int = -1
     task_id: str = ""  # the task of the latest request
     task_t0: float = 0.0  # when the first request of that task was queued
     clear_for: tuple[str, NDArray[np.bool_]] | None = None  # (waiter, volume) to clear once it left
+    slow_clear: tuple[int, bytes, NDArray[np.float64]] | None = None  # (cycle, keep, path) found
+    # by a quick-only search this cycle: a slow clearing path, reused if no alternative works
     wait_key: tuple[str, int] | None = None  # (task, sub-task) whose Wait clock runs
     wait_key_t0: float = 0.0  # when that sub-task first waited (kept across re-requests)
 
@@ -469,6 +486,11 @@ class MotionCoordinator:
     def active(self, robot: str) -> MotionRequest | None:
         """The dispatched, not yet finished request of a robot (None while parking)."""
         return self._slots[robot].active
+
+    def active_path(self, robot: str) -> NDArray[np.float64] | None:
+        """The joint path (m, 6) the active request was dispatched with (None while parking)."""
+        sl = self._slots[robot]
+        return sl.active_path if sl.active is not None else None
 
     def priority(self, robot: str) -> int:
         return self._slots[robot].priority
@@ -657,6 +679,9 @@ class MotionCoordinator:
                 # resumption rule: re-enter through a reactive RM to the pose it was written from
                 self.stats["reentries"] += 1
                 s.resume_req = req
+                s.resume_volume = s.pending_volume
+                if s.resume_volume is None:
+                    s.resume_volume = self._request_volume(s, req)
                 req = MotionRequest(
                     s.name,
                     req.task_id,
@@ -686,14 +711,26 @@ class MotionCoordinator:
                 blockers.append(oname)
                 reason = reason or WaitReason.RESERVED
                 continue
-            if (
+            ranks_above = self.has_precedence(oname, s.name) or (
+                o.priority > s.priority and not self.has_precedence(s.name, oname)
+            )
+            if ranks_above and (
                 (
-                    self.has_precedence(oname, s.name)
-                    or (o.priority > s.priority and not self.has_precedence(s.name, oname))
+                    o.waiting is not None
+                    and o.pending_volume is not None
+                    and np.any(vol & o.pending_volume)
                 )
-                and o.waiting is not None
-                and o.pending_volume is not None
-                and np.any(vol & o.pending_volume)
+                or (
+                    # o is re-entering (its re-entry RM waits or runs) towards a request whose
+                    # volume this one would claim: that volume is o's as if o were waiting for
+                    # it. Without this a robot parked for o comes back during o's re-entry RM,
+                    # blocks o's non-reactive sub-task again, and the two park each other in
+                    # turn (a livelock of deadlock resolutions).
+                    o.resume_req is not None
+                    and o.resume_volume is not None
+                    and (o.waiting is not None or (o.active is not None and o.active.reentry))
+                    and np.any(vol & o.resume_volume)
+                )
             ):
                 blockers.append(oname)
                 reason = reason or WaitReason.GOAL_OVERLAP
@@ -732,6 +769,8 @@ class MotionCoordinator:
             occ |= o.body_plain
             if o.reservation is not None:
                 occ |= o.reservation
+            if o.parking and o.move_goal is not None:
+                occ |= o.move_goal  # where a park / clearing move is taking o
         assert s.body_plain is not None
         occ &= ~s.body_plain  # a robot may always back out of where it is
         return occ
@@ -790,6 +829,7 @@ class MotionCoordinator:
         seq = self._next_seq()
         s.active = req
         s.active_seq = seq
+        s.active_path = path
         s.pending = None
         s.pending_volume = None
         s.waiting = None
@@ -859,10 +899,32 @@ class MotionCoordinator:
                 key=lambda s: self.rank(s.name),
             )
             tried: list[bool | None] = []
-            for victim in candidates:
-                waiters = [self._slots[n] for n in cyc if victim.name in graph[n]]
-                tried.append(self._clear_for(victim, waiters, rep, reason="deadlock"))
-                if tried[-1]:
+            slow: set[str] = set()  # members whose only clearing moves are slow
+            # first pass: quick clearing moves only; a member that has none (no clearing path,
+            # or only slow detours — often around the very robot that waits for it) lets that
+            # waiter retreat first and clears once it has gone (as for an idle blocker), so
+            # the waiter, not the member, goes first. Second pass: the slow clearing moves.
+            for quick in (True, False) if self.cfg.quick_clear_s > 0.0 else (False,):
+                if not quick and tried and not slow:
+                    break  # nothing left to try: the first pass' outcome stands
+                tried = []
+                for victim in candidates:
+                    if not quick and victim.name not in slow and self.cfg.quick_clear_s > 0.0:
+                        tried.append(False)
+                        continue
+                    waiters = [self._slots[n] for n in cyc if victim.name in graph[n]]
+                    tried.append(
+                        self._clear_for(victim, waiters, rep, reason="deadlock", quick=quick)
+                    )
+                    if tried[-1]:
+                        break
+                    if quick and tried[-1] is False:
+                        if victim.slow_clear is not None:
+                            slow.add(victim.name)
+                        if self._retreat_for(victim, waiters, rep):
+                            tried[-1] = True
+                            break
+                if tried and tried[-1]:
                     self.stats["deadlocks_resolved"] += 1
                     self._unresolvable.pop(key, None)
                     break
@@ -898,21 +960,16 @@ class MotionCoordinator:
                     or o.in_bundle
                 ):
                     continue
-                if self._clear_for(o, [s], rep, reason="blocking") is False and not s.in_bundle:
-                    # the idle robot is boxed in (no clearing path now, often because of the
-                    # waiting robot itself): the waiting robot retreats first, then it is
-                    # cleared for; the waiter's request stays pending (resumption rule applies)
-                    keep = s.pending_volume
-                    if (
-                        s.active is None
-                        and keep is not None
-                        and self._park(s, rep, reason=f"retreat: let {o.name} clear")
-                    ):
-                        o.clear_for = (s.name, keep.copy())
-                        self._note_resolution(
-                            s, [s], rep, f"{s.name} retreated to let {o.name} clear"
-                        )
+                quick = self.cfg.quick_clear_s > 0.0
+                if self._clear_for(o, [s], rep, reason="blocking", quick=quick) is False:
+                    # the idle robot is boxed in (no clearing path now, or only a slow detour,
+                    # often because of the waiting robot itself): the waiting robot retreats
+                    # first, then it is cleared for; the waiter's request stays pending
+                    # (resumption rule applies)
+                    if self._retreat_for(o, [s], rep):
                         break
+                    if quick:  # the waiter cannot retreat: the slow clearing move, if any
+                        self._clear_for(o, [s], rep, reason="blocking")
         # the ladder's upper rungs: repeated resolutions or a Wait that lasts too long
         for s in self._slots.values():
             if s.waiting is None or s.pending is None or s.in_bundle:
@@ -943,6 +1000,23 @@ class MotionCoordinator:
         s.waiting = None
         s.wait_cycles = 0
         s.resolutions = 0
+
+    def _retreat_for(self, o: _Slot, waiters: Sequence[_Slot], rep: CycleReport) -> bool:
+        """A waiter of ``o`` retreats to its park pose so that ``o`` can clear for it once it
+        has gone (``o.clear_for``); the waiter's request stays pending. False: none can."""
+        for s in waiters:
+            keep = s.pending_volume
+            if (
+                not s.in_bundle
+                and s.active is None
+                and keep is not None
+                and o.clear_for is None
+                and self._park(s, rep, reason=f"retreat: let {o.name} clear")
+            ):
+                o.clear_for = (s.name, keep.copy())
+                self._note_resolution(s, [s], rep, f"{s.name} retreated to let {o.name} clear")
+                return True
+        return False
 
     def clearing_pose_exists(self, robot: str, keep: NDArray[np.bool_]) -> bool:
         """Whether ``robot`` has a roadmap vertex whose body clears ``keep`` (no path check;
@@ -975,13 +1049,15 @@ class MotionCoordinator:
         rep: CycleReport,
         reason: str,
         keep: NDArray[np.bool_] | None = None,
+        quick: bool = False,
     ) -> bool | None:
         """Move ``o`` so that it no longer blocks ``waiters`` (rung 1). True if it was sent.
 
         Its park pose if it is not there and that pose clears every waiter's volume, else the
-        nearest clearing pose of its roadmap. False: no such pose / path exists now. None: not
-        tried now (``o`` is parking, in a bundle, runs a non-reactive motion, or a failed
-        search backs off).
+        nearest clearing pose of its roadmap. False: no such pose / path exists now (with
+        ``quick``: none whose clearing move takes at most ``quick_clear_s``; a slower one found
+        is kept for a call without ``quick`` in the same cycle). None: not tried now (``o`` is
+        parking, in a bundle, runs a non-reactive motion, or a failed search backs off).
         """
         if o.parking or o.in_bundle:
             return None
@@ -1004,7 +1080,17 @@ class MotionCoordinator:
                 return True
         if self._now < o.clear_retry_t:
             return None
-        path = self._clearing_path(o, keep)
+        tag = np.packbits(keep).tobytes()
+        cyc = int(self.stats["cycles"])
+        sc = o.slow_clear
+        if not quick and sc is not None and sc[0] == cyc and sc[1] == tag:
+            path: NDArray[np.float64] | None = sc[2]
+        else:
+            path, slow = self._clearing_path(o, keep, self.cfg.quick_clear_s if quick else None)
+            o.slow_clear = (cyc, tag, slow) if slow is not None else None
+            if path is None and slow is not None:
+                return False  # only a slow detour: the caller tries its alternatives first
+        o.slow_clear = None
         if path is None:
             self.stats["refused_resolutions"] += 1
             o.clear_retry_t = self._now + 1.0  # the search is not cheap: back off
@@ -1040,15 +1126,22 @@ class MotionCoordinator:
     def _at(self, s: _Slot, q: NDArray[np.float64], tol_rad: float = 1e-2) -> bool:
         return bool(np.max(np.abs(s.q - q)) <= tol_rad)
 
-    def _clearing_path(self, o: _Slot, keep: NDArray[np.bool_]) -> NDArray[np.float64] | None:
+    def _clearing_path(
+        self, o: _Slot, keep: NDArray[np.bool_], max_s: float | None = None
+    ) -> tuple[NDArray[np.float64] | None, NDArray[np.float64] | None]:
         """A planned path for ``o`` to the nearest roadmap vertex whose inflated body clears
-        ``keep`` (and the other robots' bodies and reservations); None if there is none."""
+        ``keep`` (and the other robots' bodies and reservations): ``(path, None)``, or
+        ``(None, None)`` if there is none.
+
+        ``max_s``: only a path whose nominal LSPB duration is at most this [s] is returned;
+        ``(None, slow)`` when the candidates only gave longer ones (``slow``: the fastest).
+        """
         from .roadmap import PlanStatus
 
         rm = getattr(o.planner, "roadmap", None)
         Q = getattr(rm, "q", None)
         if Q is None or len(Q) == 0:
-            return None
+            return None, None
         Q = np.asarray(Q, dtype=float)
         cand = self._clearing_candidates(o, keep)
         occ = self._occupied_for(o)
@@ -1063,6 +1156,8 @@ class MotionCoordinator:
                     others |= x.pending_volume
         half = 0.5 * self.cfg.inflate_m
         tried = 0
+        slow: NDArray[np.float64] | None = None
+        slow_s = float("inf")
         for i in cand:
             if tried >= self.cfg.clearing_candidates:
                 break
@@ -1077,8 +1172,15 @@ class MotionCoordinator:
             res = o.planner.plan(o.q.copy(), qv.copy(), occ)
             self.stats["plans"] += 1
             if res.status == PlanStatus.OK:
-                return np.asarray(res.path, dtype=float)
-        return None
+                path = np.asarray(res.path, dtype=float)
+                if max_s is None:
+                    return path, None
+                dur = _path_duration(o.model, path)
+                if dur <= max_s:
+                    return path, None
+                if dur < slow_s:
+                    slow, slow_s = path, dur
+        return None, slow
 
     def _clearing_candidates(self, o: _Slot, keep: NDArray[np.bool_]) -> NDArray[np.int64]:
         """Roadmap vertices of ``o`` whose stored body voxels do not touch ``keep``, nearest
@@ -1127,6 +1229,11 @@ class MotionCoordinator:
                 o.pending_volume is not None and np.any(home & o.pending_volume)
             ):
                 return False
+            if reason == "idle" and np.any(home & self._active_swept(o)):
+                # an idle robot does not return into the path a moving robot was planned on
+                # (it was planned around where this one stood; a reactive RM blocked by a
+                # robot parked into its path ends in a standoff); the planner asks again later
+                return False
         occ = self._occupied_for(s)
         res = s.planner.plan(s.q.copy(), s.park_q, occ)
         from .roadmap import PlanStatus
@@ -1136,6 +1243,18 @@ class MotionCoordinator:
         self._send_move(s, rep, np.asarray(res.path, dtype=float), reason)
         self.stats["parks"] += 1
         return True
+
+    def _active_swept(self, o: _Slot) -> NDArray[np.bool_]:
+        """The swept volume of ``o``'s dispatched reactive RM path (empty if none)."""
+        a = o.active
+        if a is None or o.parking or a.kind != SubtaskType.RM or o.active_path is None:
+            return np.zeros(self._n_vox, dtype=bool)
+        if o.active_swept is None or o.active_swept[0] != o.active_seq:
+            o.active_swept = (
+                o.active_seq,
+                self._volume(o, o.active_path, 0.5 * self.cfg.inflate_m),
+            )
+        return o.active_swept[1]
 
     def _send_move(
         self, s: _Slot, rep: CycleReport, path: NDArray[np.float64], reason: str
@@ -1151,6 +1270,7 @@ class MotionCoordinator:
         s.parking = True
         s.displaced = True
         s.move_reason = reason
+        s.move_goal = self._volume(s, path[-1], 0.5 * self.cfg.body_inflate_m)
         seq = self._next_seq()
         s.active_seq = seq
         rep.parked.append(s.name)
@@ -1169,6 +1289,19 @@ class MotionCoordinator:
                 park=True,
             )
         )
+
+
+def _path_duration(model: Any, path: NDArray[np.float64]) -> float:
+    """Nominal duration of a joint path [s]: LSPB at the model's limits (a model without
+    limits: the ∞-norm length at 1 rad/s)."""
+    dq_max = getattr(model, "dq_max", None)
+    ddq_max = getattr(model, "ddq_max", None)
+    if dq_max is None or ddq_max is None:
+        P = np.atleast_2d(path)
+        return float(np.sum(np.max(np.abs(np.diff(P, axis=0)), axis=1))) if len(P) > 1 else 0.0
+    from .trajectory import plan_lspb
+
+    return float(plan_lspb(path, dq_max, ddq_max).duration)
 
 
 def _start_pose(req: MotionRequest) -> NDArray[np.float64] | None:

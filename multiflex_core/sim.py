@@ -266,6 +266,10 @@ class SimConfig:
         planner_cycle_s: planning cycle (default: the cell's).
         arrival_jitter_s: each timed event fires up to this much later [s].
         max_time_s: give up (``deadlock`` / incomplete) after this much virtual time.
+        run_to_liveness_bound: run at least until the planner's liveness bound (+ two
+            planning cycles) even if ``max_time_s`` is shorter, so that a job that does not
+            end is failed by the planner with its reason rather than cut off (the campaign's
+            classification relies on it).
         servo_tau_s: servo time constant of the controller model.
         cache_dir: roadmap cache directory.
         faults: timing faults (:class:`FaultConfig`; None or all-zero: none).
@@ -278,6 +282,7 @@ class SimConfig:
     planner_cycle_s: float | None = None
     arrival_jitter_s: float = 3.0
     max_time_s: float = 1200.0
+    run_to_liveness_bound: bool = False
     servo_tau_s: float = 0.0
     cache_dir: Path | None = None
     faults: FaultConfig | None = None
@@ -447,6 +452,19 @@ class Simulation:
         if cfg.faults is not None and cfg.faults.active:
             self.faults = TimingFaults(cfg.faults, rng, len(self.names))
 
+    def max_steps(self) -> int:
+        """Periods :meth:`run` runs at most (``max_time_s``, or the liveness bound + two
+        planning cycles with ``run_to_liveness_bound``; the goal check that sets the bound
+        is the one the first planning cycle runs, done here at t = 0)."""
+        t_max = self.cfg.max_time_s
+        if self.cfg.run_to_liveness_bound:
+            if not self.planner._checked:  # noqa: SLF001 - the first cycle's check, at t = 0
+                self.planner.check_goals(0.0)
+            b = self.planner.liveness_bound_s
+            if b is not None:
+                t_max = max(t_max, float(b) + 2.0 * self.cycle_s)
+        return int(t_max / self.T) + 1
+
     def run(self, probe: Callable[[float, Simulation], None] | None = None) -> SimResult:
         """Run until every task ended, or ``max_time_s``.
 
@@ -466,7 +484,7 @@ class Simulation:
         steps = 0
         qp_bad = 0
         overruns = 0
-        max_steps = int(self.cfg.max_time_s / T) + 1
+        max_steps = self.max_steps()
         t = 0.0
         faults = self.faults
         if faults is not None:

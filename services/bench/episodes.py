@@ -17,8 +17,13 @@ references at full speed (``speed_scale = 1``):
 *job* episodes generate a random valid job (random task DAG, allowed-robot sets, shared and
 crossing stations, approach → NMA grasp → depart bundles, ``run_if`` branches, random RM
 goals, part arrivals), run it in :class:`~multiflex_core.sim.Simulation` and classify it:
-completed / failed with reasons / stalled (``max_time`` reached with tasks neither done nor
-failed with a reason, or no sub-task finished for ``stall_s``).
+completed / failed with reasons / stalled (the time limit reached with tasks neither done nor
+failed with a reason, or no task or sub-task changed state for ``STALL_S``). The time limit is
+the planner's liveness bound (+ two planning cycles) or the episode's budget
+(3 s + 1.5 x the serial estimate), whichever is longer: the liveness rule promises an end
+within the planner's bound, and an episode cut before it would be classified before the
+planner could fail a task with its reason; episodes that needed more than the budget are
+counted as ``over_budget``.
 
 Both kinds run under timing faults drawn from the episode's generator
 (:class:`~multiflex_core.sim.FaultConfig`, plus the servo lag ``servo_tau_s``), and record
@@ -703,6 +708,7 @@ def run_job(ctx: CellContext, spec: EpisodeSpec, check: bool = True) -> dict[str
         period_s=st["period_s"],
         arrival_jitter_s=st["arrival_jitter_s"],
         max_time_s=st["max_time_s"],
+        run_to_liveness_bound=True,
         servo_tau_s=st["servo_tau_s"],
         faults=st["faults"] if st["faults"].active else None,
         cache_dir=ctx.cache_dir,
@@ -710,7 +716,12 @@ def run_job(ctx: CellContext, spec: EpisodeSpec, check: bool = True) -> dict[str
     sim = Simulation(ctx.cell, job, cfg, planners=ctx.planners)
     R = len(sim.names)
     q0 = np.array([p.q for p in sim.plants])
-    rec = Recorder(q0, int(cfg.max_time_s / sim.T) + 2)
+    # the episode runs to the planner's liveness bound at least (DESIGN.md "Safety and
+    # liveness": a job completes or fails tasks with reasons *within that bound*); the
+    # campaign's own budget (3 s + 1.5 x the serial estimate) is reported as ``over_budget``
+    n_max = sim.max_steps()
+    t_limit = round((n_max - 1) * sim.T, 6)
+    rec = Recorder(q0, n_max + 2)
     hold = np.zeros(R, dtype=bool)
     prog: dict[str, Any] = {"key": None, "t": 0.0, "next": 0.5}
 
@@ -744,7 +755,7 @@ def run_job(ctx: CellContext, spec: EpisodeSpec, check: bool = True) -> dict[str
     if stalled_early:
         outcome, why = "stalled", f"no task or sub-task changed state for {STALL_S:g} s (at {rec.k * sim.T:.1f} s)"
     elif ended < total or summary.get("incomplete"):
-        outcome, why = "stalled", f"max_time {cfg.max_time_s:g} s reached with {total - ended} of {total} tasks open"
+        outcome, why = "stalled", f"time limit {t_limit:g} s reached with {total - ended} of {total} tasks open"
     elif failed and all(f.get("reason") for f in failed):
         outcome, why = "failed_with_reason", "; ".join(f"{f['task']}: {f['reason']}" for f in failed)[:300]
     elif failed:
@@ -753,7 +764,7 @@ def run_job(ctx: CellContext, spec: EpisodeSpec, check: bool = True) -> dict[str
         outcome, why = "completed", ""
     fspec = st["faults"].spec()
     sim_args = (
-        f"--seed {spec.seed} --period-ms {spec.period_ms:g} --max-time {cfg.max_time_s!r} "
+        f"--seed {spec.seed} --period-ms {spec.period_ms:g} --max-time {t_limit!r} "
         f"--arrival-jitter {cfg.arrival_jitter_s!r} --servo-tau-ms {st['servo_tau_ms']!r} --faults {fspec}"
     )
     res: dict[str, Any] = {
@@ -768,6 +779,9 @@ def run_job(ctx: CellContext, spec: EpisodeSpec, check: bool = True) -> dict[str
         "servo_tau_s": cfg.servo_tau_s,
         "sim_time_s": summary.get("sim_time_s"),
         "periods": summary.get("periods"),
+        "budget_s": cfg.max_time_s,
+        "liveness_bound_s": sim.planner.liveness_bound_s,
+        "over_budget": bool(float(summary.get("sim_time_s") or 0.0) > cfg.max_time_s),
         "outcome": outcome,
         "why": why,
         "monitor": {

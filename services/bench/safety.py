@@ -123,6 +123,7 @@ def aggregate(results: list[dict[str, Any]], wall_s: float) -> dict[str, Any]:
             "completed": sum(1 for r in jobs if r.get("outcome") == "completed"),
             "failed_with_reason": sum(1 for r in jobs if r.get("outcome") == "failed_with_reason"),
             "stalled": sum(1 for r in jobs if r.get("outcome") == "stalled"),
+            "over_budget": sum(1 for r in jobs if r.get("over_budget")),
             "errors": sum(1 for r in rs if r.get("outcome") == "error"),
             "episode_wall_s_mean": round(sum(r["wall_s"] for r in rs) / max(1, len(rs)), 4),
             "sim_time_s": round(sum(float(r.get("sim_time_s") or 0.0) for r in rs), 2),
