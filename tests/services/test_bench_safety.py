@@ -242,6 +242,9 @@ FOUND_BY_THE_CAMPAIGN = (
     "ref-quad-16ms-773",
     "ref-tri-16ms-475",
     "ref-quad-16ms-3422",  # head-on into a robot standing at a fixture: no braking credit for it
+    "ref-quad-16ms-1808",  # 16 ms: the stop horizon needs periods for its linearisation
+    "ref-tri-16ms-1735",
+    "ref-tri-16ms-844",  # -12.6 mm with one extra period: a wrist turning at 5 rad/s
 )
 
 
@@ -284,3 +287,51 @@ def test_campaign_subset_has_no_violation_and_no_stall() -> None:
     assert a["violations"]["monitor"] == 0, failing
     assert a["violations"]["coal"] == 0, failing
     assert a["stalled"] == 0, failing
+
+
+#: job episodes the campaign found stalled (issue 11), with the cause each exposed; each must
+#: now complete (the generated job can be done)
+STALLED_JOBS_FOUND = (
+    # a tucked idle robot next to a station another robot descends to: its only clearing
+    # paths were 18-vertex roadmap detours (51 rad, 14 s); now the waiting robot retreats and
+    # the blocker clears on a direct path
+    "job-tri-16ms-67",
+    # two bundles whose volumes each touch the other robot's park body: the deadlock
+    # resolver parked the two robots in turn (a re-entering robot's bundle volume was not
+    # held against the robot parked for it), then a 43 rad clearing detour
+    "job-tri-16ms-967",
+    # an idle robot parked back into the path a moving robot's RM was planned on: a standoff
+    # (4 ms)
+    "job-tri-4ms-808",
+)
+
+
+@pytest.mark.parametrize("episode", STALLED_JOBS_FOUND)
+def test_job_episodes_the_campaign_found_stalled_complete(episode: str) -> None:
+    from services.bench import safety
+    from services.bench.episodes import EpisodeSpec, run_job
+
+    safety._init(str(REPO / ".cache" / "roadmaps"))
+    spec = EpisodeSpec.parse(episode)
+    r = run_job(safety._ctx(spec.cell), spec, check=False)
+    assert r["outcome"] == "completed", (r["outcome"], r["why"])
+    assert r["monitor"]["violations"] == 0, r["monitor"]
+    assert r["sim_time_s"] < 30.0, r["sim_time_s"]
+
+
+def test_job_episode_runs_to_the_liveness_bound_not_the_budget() -> None:
+    """The episode budget (3 s + 1.5 x serial estimate) was shorter than the planner's own
+    liveness bound: job-tri-16ms-967 needs 22 s of its 16 s budget (its bound: 74 s) and was
+    classified 'stalled' while it progressed. It runs to the bound now, and is reported as
+    over budget."""
+    from services.bench import safety
+    from services.bench.episodes import EpisodeSpec, run_job
+
+    safety._init(str(REPO / ".cache" / "roadmaps"))
+    spec = EpisodeSpec.parse("job-tri-16ms-967")
+    r = run_job(safety._ctx(spec.cell), spec, check=False)
+    assert r["liveness_bound_s"] > r["budget_s"]
+    assert r["outcome"] == "completed"
+    assert r["over_budget"] == (r["sim_time_s"] > r["budget_s"])
+    t_limit = float(r["simulate_args"].split("--max-time ")[1].split()[0])
+    assert t_limit >= r["liveness_bound_s"], r["simulate_args"]  # the replay runs as long
