@@ -663,5 +663,5 @@ def test_standoff_progress_is_measured_along_the_dispatched_path():
     rem = [_remaining(q, goal, path) for q in qs]
     straight = [float(np.max(np.abs(q - goal))) for q in qs]
     assert straight[-1] > straight[0]
-    assert all(b < a for a, b in zip(rem, rem[1:])), rem
+    assert all(b < a for a, b in zip(rem, rem[1:], strict=False)), rem
     assert rem[0] == pytest.approx(5.0) and rem[-1] == pytest.approx(2.0)
