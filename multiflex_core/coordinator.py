@@ -30,10 +30,17 @@ volume for NRM/NMA/bundle), against every other robot Y:
 2. Y has higher priority and its pending (waiting) goal or volume intersects V
    → Wait (priority decides simultaneous requests; the cycle processes robots in
    priority order, so the higher-priority robot has reserved first when it could).
+   While Y re-enters (its re-entry RM waits or runs, resumption rule below) the volume of
+   the request the re-entry leads to counts as Y's pending volume, so a robot that was
+   moved out of Y's way cannot come back during the re-entry and block Y again.
 3. X's motion is non-reactive (NRM / NMA / bundle) and V ∩ body(Y) ≠ ∅ → Wait:
    a non-reactive motion cannot avoid Y.
 4. X's request is an RM and its goal intersects Y's body while Y is standing still
    → Wait (Y will move on, or be parked if it has nothing to do).
+
+Park and clearing moves: their destinations are registered as occupied for the other
+robots' roadmap queries while they run, and an idle robot is not sent home into the path a
+moving robot's RM was planned on (the Cell Planner asks again later).
 
 Otherwise: RM requests are planned on X's roadmap, with the bodies and reservations of
 all other robots registered as occupied (minus X's own current body, so a robot close
