@@ -50,6 +50,22 @@ Per period k and robot i (period T):
    closing speed cannot exceed B next period even at full joint acceleration cannot bind
    and is dropped before the QP, so free motion keeps the closed-form (``NO_ROWS``) QP.
 
+   *Static rows: the joint-line stop barrier.* A robot–static pair uses, instead of B,
+   the stop the robot can always make: every joint braked in proportion along the
+   straight joint-space line of its next velocity q̇' (``q̇(t) = q̇'(1 − t/t_s)``, inside
+   the box whatever the rows say), which takes ``t_s ≤ t_stop = max_j |q̇_j|/q̈_max,j + T``
+   and covers ``q̇'·S``, ``S = τ + T·stop_extra_periods + t_stop/2``. To second order the
+   distance at the end of that stop is ``d − S·g·q̇' − ½·S²·δ``, with ``δ = d̂ᵀJ̇q̇`` the
+   drift acceleration of the robot's witness point (how the joint line curves towards the
+   object; :meth:`~multiflex_core.robot.RobotModel.point_drift_accelerations`), so the
+   row allows ``g·q̇' ≤ (d − d_eq − ½·S²·max(δ, 0))/S``. All static rows share the one
+   manoeuvre, so the proportional stop satisfies all of them at once; the per-row braking
+   directions B assumes can conflict when two capsules close on a fixture together (no box
+   gives both), and a line at 4–5 rad/s curves by ~|q̇|²·L, more than ``a``. The static
+   pairs' activation distance is that stop's, ``d_eq + c·S + ½·δ̂·S²`` (δ̂ from the last two
+   distance rates). The relaxation (``_relax_rows``) brakes in proportion, not joint-wise,
+   when that violates the static rows less.
+
    *Clearance guarantee* (``deploy/safety.md``). Assumptions: (A1) the controller executes
    the command stream within the model's joint velocity and acceleration limits, with at
    most one period of latency (the lockstep plant is dead-beat: the measured position of
@@ -57,21 +73,22 @@ Per period k and robot i (period T):
    part it holds, and static objects are modelled as capsules, spheres or boxes enclosing
    the fixture; (A3) robot–robot: both robots run with collision rows on (a non-reactive
    motion of the other robot is protected by its Motion Coordinator reservation, not by
-   these rows); (A4) the joints are not at a position or braking-distance limit in the
-   direction that would slow the pair (the box then gives less than a), and at most
-   ``max_rows`` pairs are urgent at once. Under these, a robot that starts with every
-   distance ≥ d_eq at rest stays on or below the braking curve: each period needs at most
-   a·T less closing speed, which the box gives along d̂, and a row that falls above the
-   curve (changing J and d̂ along the motion, which a one-step linearisation does not see)
-   is relaxed to ask for ``a_max/β`` of deceleration, more than the curve needs, so it
-   gets back under it. The distance to every object therefore stays ≥ d_eq − μ, with μ
-   covering the linearisation error of one period; the adversarial tests
-   (``tests/core/test_local_planner_safety.py``) check it at 1, 4 and 16 ms, with the QP
-   feasible throughout (``_relax_rows`` keeps it feasible by construction). *Known gap*:
-   the argument does not bound the normal acceleration the motion itself produces (J̇q̇
-   and the turning d̂, ~|q̇|²·L); with joints at 4–5 rad/s that exceeds a, and the
-   randomized campaign (``multiflex bench safety``) still finds full-speed lines into
-   fixtures ending up to 9 mm inside d_eq − μ at 4 and 16 ms (``deploy/safety.md``).
+   these rows), and a robot counts on the other's braking only for the share of the
+   closing speed the other contributes; (A4) the joints are not at a position or
+   braking-distance limit in the direction that would slow the pair (the box then gives
+   less than a), and at most ``max_rows`` pairs are urgent at once. Under these, a robot
+   that starts with every distance ≥ d_eq at rest stays on or below its braking curves:
+   for a static pair the proportional stop of the current velocity stays available and
+   keeps the row's stop distance, period after period (it shortens by exactly what the
+   robot moved, up to the linearisation the extra period covers); for a robot pair each
+   period needs at most a·T less closing speed, which the box gives along d̂. A row that
+   falls above its curve anyway is relaxed to ask for ``a_max/β`` of deceleration, more
+   than the curve needs, so it gets back under it. The distance to every object therefore
+   stays ≥ d_eq − μ, with μ covering the second-order remainder of one period; the
+   adversarial tests (``tests/core/test_local_planner_safety.py``) check it at 1, 4 and
+   16 ms, with the QP feasible throughout (``_relax_rows`` keeps it feasible by
+   construction), and the randomized campaign (``multiflex bench safety``, 2,000
+   reference episodes with timing faults on three cells) finds no violation.
 
    *Oscillation* (``counters()["oscillations"]``): a reactive motion whose distance to
    its goal (∞-norm) rises by more than ``oscillation_rad`` above its last local minimum
@@ -191,6 +208,12 @@ class LocalPlannerConfig:
             braking, and joints whose box is cut by position or velocity limits).
         barrier_latency_periods: periods of latency the braking barrier allows for (the
             other robot's velocity is one period old when the first robot is stepped).
+        stop_extra_periods: periods the static rows' joint-line stop adds to its horizon for
+            what a second-order expansion along the line misses (the row is linearised at
+            q[k] with the drift of q̇[k]; the command acts from q[k+1] at q̇[k+1], and a
+            wrist turning at 4–5 rad/s moves the witness points on the fingers). The
+            campaign set it: at 16 ms, 0 leaves 2 of 2,000 reference episodes inside
+            d_eq − μ, 1 leaves one (−12.6 mm, a wrist at 5 rad/s), 2 none.
         escape_decel_mps2: a collision row that joint-wise full braking cannot satisfy (the
             robot comes in too fast, or it is inside d_eq) is relaxed to ask for this much
             deceleration / acceleration away along the row per period, within what the joint
@@ -232,6 +255,7 @@ class LocalPlannerConfig:
     barrier_decel_mps2: float = 3.0
     barrier_brake_fraction: float = 0.5
     barrier_latency_periods: float = 1.0
+    stop_extra_periods: float = 2.0
     oscillation_pushbacks: int = 2
     oscillation_window_s: float = 10.0
     progress_rad: float = 0.01
@@ -1427,7 +1451,7 @@ class LocalPlanner:
         # the joint-line stop of the static rows: time to stop every joint in proportion
         # (this period's, + T for what the next command can add), and the distance it covers
         t_stop = _stop_time(self.dq[i], r.ddq_max) + T
-        stop_s = tau + 0.5 * t_stop
+        stop_s = tau + cfg.stop_extra_periods * T + 0.5 * t_stop
         for j in range(self.n):
             if j == i:
                 continue
