@@ -923,5 +923,5 @@ def _remaining(
     off = np.max(np.abs(q - foot), axis=1)
     seg = np.max(np.abs(ab), axis=1)
     tail = np.concatenate([np.cumsum(seg[::-1])[::-1][1:], [0.0]])  # after each segment
-    rest = off + (1.0 - u) * seg + tail
-    return float(np.min(rest))
+    k = int(np.flatnonzero(off <= off.min() + 1e-12)[-1])  # the nearest point (latest on ties)
+    return float(off[k] + (1.0 - u[k]) * seg[k] + tail[k])
