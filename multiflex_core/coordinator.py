@@ -494,11 +494,6 @@ class MotionCoordinator:
         """The dispatched, not yet finished request of a robot (None while parking)."""
         return self._slots[robot].active
 
-    def active_path(self, robot: str) -> NDArray[np.float64] | None:
-        """The joint path (m, 6) the active request was dispatched with (None while parking)."""
-        sl = self._slots[robot]
-        return sl.active_path if sl.active is not None else None
-
     def priority(self, robot: str) -> int:
         return self._slots[robot].priority
 

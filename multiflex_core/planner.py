@@ -43,12 +43,8 @@ the per-wait timeout (``CoordinatorConfig.wait_timeout_s``) fails the task with 
 since when and how it ended (``dispatched``, ``dispatched after <resolution>``,
 ``timed out: …``, ``task failed: …``, ``open at end``).
 
-Standoff monitor. For every robot executing a reactive RM the planner tracks how far it
-still has to go from the measured ``q`` (:meth:`observe`): the ∞-norm joint distance to the
-RM goal, or, on a path of several segments (a roadmap detour, on which the straight-line
-distance to the goal may grow for seconds while the robot moves well), the ∞-norm
-distance to the nearest point of the dispatched path plus the path's ∞-norm length from
-there to the goal. No progress of
+Standoff monitor. For every robot executing a reactive RM the planner tracks the ∞-norm
+joint distance to the RM goal from the measured ``q`` (:meth:`observe`). No progress of
 ``standoff_progress_rad`` for ``standoff_s`` while another robot's body is within
 ``standoff_near_m`` is a standoff: the lower-ranked robot of the pair (fixed priority, waiting robots aged) yields —
 its RM, if any, goes back to pending and it moves to its park pose or a clearing pose of the
@@ -687,7 +683,7 @@ class CellPlanner:
                 st.so_key = None
                 continue
             key = (a.task_id, a.subtask_index, st.seq)
-            d = _remaining(st.q, a.q_goal, co.active_path(r))
+            d = float(np.max(np.abs(st.q - a.q_goal)))
             if st.so_key != key:
                 st.so_key, st.so_best, st.so_t = key, d, t
                 continue
@@ -904,24 +900,3 @@ def robots_for_mode(mode: str, robots: Sequence[str]) -> tuple[str, ...]:
     if mode == "single":
         return (robots[0],)
     return tuple(robots)
-
-
-def _remaining(
-    q: NDArray[np.float64], q_goal: NDArray[np.float64], path: NDArray[np.float64] | None
-) -> float:
-    """How far a robot at ``q`` still has to go to ``q_goal`` along ``path`` (m, 6) [rad]
-    (∞-norm; see the module docstring, "Standoff monitor")."""
-    direct = float(np.max(np.abs(q - q_goal)))
-    if path is None or len(path) < 3:
-        return direct
-    P = np.asarray(path, dtype=float)
-    a, b = P[:-1], P[1:]
-    ab = b - a
-    L2 = np.einsum("ij,ij->i", ab, ab)
-    u = np.clip(np.einsum("ij,ij->i", q - a, ab) / np.maximum(L2, 1e-12), 0.0, 1.0)
-    foot = a + u[:, None] * ab
-    off = np.max(np.abs(q - foot), axis=1)
-    seg = np.max(np.abs(ab), axis=1)
-    tail = np.concatenate([np.cumsum(seg[::-1])[::-1][1:], [0.0]])  # after each segment
-    k = int(np.flatnonzero(off <= off.min() + 1e-12)[-1])  # the nearest point (latest on ties)
-    return float(off[k] + (1.0 - u[k]) * seg[k] + tail[k])

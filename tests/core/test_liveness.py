@@ -643,25 +643,3 @@ def test_wait_timeout_hands_the_task_to_another_allowed_robot(cell, planners):
     w = [w for w in s["wait_log"] if w["robot"] == "r2"][0]
     assert w["ended"].startswith("timed out") and "given back" in w["ended"]
     assert s["per_robot"]["r1"]["tasks_done"] == 2 and s["per_robot"]["r2"]["tasks_done"] == 0
-
-
-def test_standoff_progress_is_measured_along_the_dispatched_path():
-    """A roadmap detour's straight-line (∞-norm) distance to the goal may grow for seconds
-    while the robot moves well along it (seen: job-tri-16ms-967, a 'standoff' detected on a
-    robot moving at 2-4 rad/s); the monitor measures what is left of the path."""
-    from multiflex_core.planner import _remaining
-
-    goal = np.zeros(6)
-    path = np.array([[1.0, 0, 0, 0, 0, 0], [1.0, 0, 0, 2.0, 0, 0], [0.0, 0, 0, 2.0, 0, 0], goal])
-    # direct (two rows or none): the ∞-norm distance to the goal
-    assert _remaining(path[0], goal, None) == pytest.approx(1.0)
-    assert _remaining(path[0], goal, path[[0, -1]]) == pytest.approx(1.0)
-    # along the detour, the remaining length shrinks monotonically although the straight
-    # distance to the goal grows from 1 to 2 rad
-    qs = [path[0] + f * (path[1] - path[0]) for f in np.linspace(0.0, 1.0, 5)]
-    qs += [path[1] + f * (path[2] - path[1]) for f in np.linspace(0.0, 1.0, 5)[1:]]
-    rem = [_remaining(q, goal, path) for q in qs]
-    straight = [float(np.max(np.abs(q - goal))) for q in qs]
-    assert straight[-1] > straight[0]
-    assert all(b < a for a, b in zip(rem, rem[1:], strict=False)), rem
-    assert rem[0] == pytest.approx(5.0) and rem[-1] == pytest.approx(2.0)

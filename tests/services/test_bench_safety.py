@@ -303,6 +303,10 @@ STALLED_JOBS_FOUND = (
     # an idle robot parked back into the path a moving robot's RM was planned on: a standoff
     # (4 ms)
     "job-tri-4ms-808",
+    # a wrist-spinning RM crawling past an idle robot for 11.6 s: the standoff monitor (the
+    # ∞-norm distance to the goal) makes the idle robot yield; a progress measure along the
+    # dispatched path (tried, reverted) saw progress and let it crawl
+    "job-deburr-16ms-2252",
 )
 
 
