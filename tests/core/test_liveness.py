@@ -643,3 +643,47 @@ def test_wait_timeout_hands_the_task_to_another_allowed_robot(cell, planners):
     w = [w for w in s["wait_log"] if w["robot"] == "r2"][0]
     assert w["ended"].startswith("timed out") and "given back" in w["ended"]
     assert s["per_robot"]["r1"]["tasks_done"] == 2 and s["per_robot"]["r2"]["tasks_done"] == 0
+
+
+def test_a_re_entering_robot_keeps_its_request_volume_against_lower_priority_robots():
+    """Seen (job-tri-16ms-967): a robot parked out of a higher-priority robot's way came back
+    during that robot's re-entry RM (only the re-entry goal was protected) and blocked its
+    bundle again; the two were parked in turn. Now the volume of the request a re-entry
+    leads to counts as the re-entering robot's pending volume (rule 2)."""
+    mc = _make()
+    nrm = MotionRequest(
+        robot="a", task_id="ta", subtask_index=1, kind=SubtaskType.NRM,
+        path=np.stack([_q(-0.2), _q(-0.1), _q(0.0)]),
+    )  # fmt: skip
+    mc.request(nrm, requeued=True)  # displaced since queued: re-entry first
+    rep = mc.cycle(t=0.0)
+    cmd_a = [c for c in rep.commands if c.robot == "a"]
+    assert cmd_a and cmd_a[0].kind == SubtaskType.RM  # the re-entry RM to the NRM's start
+    assert mc.active("a") is not None and mc.active("a").reentry
+    mc.request(_rm("b", _q(0.02), task="tb"))  # b's goal lies on a's NRM line, not at -0.2
+    rep = mc.cycle(t=0.04)
+    assert not [c for c in rep.commands if c.robot == "b" and not c.waiting]
+    w = mc.waiting("b")
+    assert w is not None and w.reason == WaitReason.GOAL_OVERLAP and w.waiting_for == ("a",)
+
+
+def test_a_blocker_with_only_a_slow_clearing_path_lets_the_waiter_retreat_first():
+    """Seen (job-tri-16ms-67): an idle robot's only clearing paths were long roadmap detours
+    around the waiting robot (18 vertices, 51 rad, 14 s). A clearing move longer than
+    ``quick_clear_s`` is not taken at once: the waiting robot retreats to its park pose
+    first, and the blocker clears once it has gone."""
+    mc = _make(vertices_b=[_q(-0.5, 0.8)], quick_clear_s=1.0)  # 1.1 (1 rad/s): slow
+    mc.observe("a", _q(-0.3))
+    mc.request(_rm("a", _q(0.62), task="ta"))  # a's goal lies in b's (idle, parked) body
+    order = []
+    for k in range(40):
+        rep = mc.cycle(t=0.04 * k)
+        for c in rep.commands:
+            if c.park:
+                order.append(c.robot)
+                mc.observe(c.robot, c.path[-1])  # arrives at once
+                mc.complete(c.robot, c.seq)
+        if "b" in order:
+            break
+    assert order[:2] == ["a", "b"], order  # a retreats, then b clears
+    assert mc.stats["clearing_moves"] == 1
