@@ -38,10 +38,6 @@ volume for NRM/NMA/bundle), against every other robot Y:
 4. X's request is an RM and its goal intersects Y's body while Y is standing still
    → Wait (Y will move on, or be parked if it has nothing to do).
 
-Park and clearing moves: their destinations are registered as occupied for the other
-robots' roadmap queries while they run, and an idle robot is not sent home into the path a
-moving robot's RM was planned on (the Cell Planner asks again later).
-
 Otherwise: RM requests are planned on X's roadmap, with the bodies and reservations of
 all other robots registered as occupied (minus X's own current body, so a robot close
 to another can always back out; the local planner keeps it clear reactively). A path
@@ -296,8 +292,6 @@ class _Slot:
     pending_volume: NDArray[np.bool_] | None = None
     active: MotionRequest | None = None  # dispatched, not yet done
     active_seq: int = 0
-    active_path: NDArray[np.float64] | None = None  # the dispatched path of ``active``
-    active_swept: tuple[int, NDArray[np.bool_]] | None = None  # (seq, swept volume), lazily
     reservation: NDArray[np.bool_] | None = None  # held reservation (goal / swept / bundle)
     in_bundle: bool = False
     waiting: WaitInfo | None = None
@@ -312,7 +306,6 @@ class _Slot:
     resume_req: MotionRequest | None = None  # the request a re-entry RM leads to
     resume_volume: NDArray[np.bool_] | None = None  # its volume (valid while resume_req is set)
     move_reason: str = ""  # why the current park / clearing move was sent
-    move_goal: NDArray[np.bool_] | None = None  # body at the park / clearing move's end (while parking)
     displaced: bool = False  # held or moved since its pending request was queued
     clear_retry_t: float = -1.0  # no clearing-pose search before this time (after a failed one)
     last_resolution_cycle: int = -1
@@ -771,8 +764,6 @@ class MotionCoordinator:
             occ |= o.body_plain
             if o.reservation is not None:
                 occ |= o.reservation
-            if o.parking and o.move_goal is not None:
-                occ |= o.move_goal  # where a park / clearing move is taking o
         assert s.body_plain is not None
         occ &= ~s.body_plain  # a robot may always back out of where it is
         return occ
@@ -831,7 +822,6 @@ class MotionCoordinator:
         seq = self._next_seq()
         s.active = req
         s.active_seq = seq
-        s.active_path = path
         s.pending = None
         s.pending_volume = None
         s.waiting = None
@@ -1231,11 +1221,6 @@ class MotionCoordinator:
                 o.pending_volume is not None and np.any(home & o.pending_volume)
             ):
                 return False
-            if reason == "idle" and np.any(home & self._active_swept(o)):
-                # an idle robot does not return into the path a moving robot was planned on
-                # (it was planned around where this one stood; a reactive RM blocked by a
-                # robot parked into its path ends in a standoff); the planner asks again later
-                return False
         occ = self._occupied_for(s)
         res = s.planner.plan(s.q.copy(), s.park_q, occ)
         from .roadmap import PlanStatus
@@ -1245,18 +1230,6 @@ class MotionCoordinator:
         self._send_move(s, rep, np.asarray(res.path, dtype=float), reason)
         self.stats["parks"] += 1
         return True
-
-    def _active_swept(self, o: _Slot) -> NDArray[np.bool_]:
-        """The swept volume of ``o``'s dispatched reactive RM path (empty if none)."""
-        a = o.active
-        if a is None or o.parking or a.kind != SubtaskType.RM or o.active_path is None:
-            return np.zeros(self._n_vox, dtype=bool)
-        if o.active_swept is None or o.active_swept[0] != o.active_seq:
-            o.active_swept = (
-                o.active_seq,
-                self._volume(o, o.active_path, 0.5 * self.cfg.inflate_m),
-            )
-        return o.active_swept[1]
 
     def _send_move(
         self, s: _Slot, rep: CycleReport, path: NDArray[np.float64], reason: str
@@ -1272,7 +1245,6 @@ class MotionCoordinator:
         s.parking = True
         s.displaced = True
         s.move_reason = reason
-        s.move_goal = self._volume(s, path[-1], 0.5 * self.cfg.body_inflate_m)
         seq = self._next_seq()
         s.active_seq = seq
         rep.parked.append(s.name)

@@ -687,22 +687,3 @@ def test_a_blocker_with_only_a_slow_clearing_path_lets_the_waiter_retreat_first(
             break
     assert order[:2] == ["a", "b"], order  # a retreats, then b clears
     assert mc.stats["clearing_moves"] == 1
-
-
-def test_an_idle_robot_does_not_park_into_a_moving_robots_planned_path():
-    """Seen (job-tri-4ms-808): an idle robot went home into the path a moving robot's RM
-    had been planned on around it (a standoff followed). The idle park waits until that
-    RM is done."""
-    mc = _make()
-    mc.observe("b", _q(0.6, 0.6))  # b stands clear of a's line; its park pose is on it
-    mc.request(_rm("a", _q(0.9), task="ta"))
-    rep = mc.cycle(t=0.0)
-    seq_a = [c.seq for c in rep.commands if c.robot == "a"][0]
-    mc.request_park("b")
-    rep = mc.cycle(t=0.04)
-    assert not [c for c in rep.commands if c.robot == "b"], "b would park into a's path"
-    mc.observe("a", _q(0.9))
-    mc.complete("a", seq_a)
-    mc.request_park("b")
-    rep = mc.cycle(t=0.08)
-    assert [c for c in rep.commands if c.robot == "b" and c.park]

@@ -300,13 +300,17 @@ STALLED_JOBS_FOUND = (
     # resolver parked the two robots in turn (a re-entering robot's bundle volume was not
     # held against the robot parked for it), then a 43 rad clearing detour
     "job-tri-16ms-967",
-    # an idle robot parked back into the path a moving robot's RM was planned on: a standoff
-    # (4 ms)
+    # 4 ms: the episode's budget (12.5 s) was shorter than the time the job needs (14.6 s:
+    # an idle robot parks back into the path a moving robot's RM was planned on, a standoff
+    # follows); it runs to the liveness bound now
     "job-tri-4ms-808",
     # a wrist-spinning RM crawling past an idle robot for 11.6 s: the standoff monitor (the
     # ∞-norm distance to the goal) makes the idle robot yield; a progress measure along the
     # dispatched path (tried, reverted) saw progress and let it crawl
     "job-deburr-16ms-2252",
+    # a refused idle park (not into a moving robot's planned path: tried, dropped) changed
+    # the clearing poses that followed, and a three-robot RM detour ended in standoffs
+    "job-tri-16ms-5109",
 )
 
 
