@@ -17,7 +17,7 @@ venv: $(STAMP)
 
 test: $(STAMP)
 	$(PY) -m ruff check multiflex_core services controller_emu deploy tests
-	$(PY) -m pytest -q -m "not campaign" tests
+	$(PY) -m pytest -q tests
 
 test-fast: $(STAMP)
 	$(PY) -m pytest -q -x -m "not slow and not integration and not soak" tests

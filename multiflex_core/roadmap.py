@@ -145,6 +145,7 @@ class PlanStats:
         local_checks_failed: of which found a collision.
         shortcut_checks: checks spent on shortcutting.
         shortcuts: waypoints removed by shortcutting.
+        unwrapped: intermediate waypoints whose joints were taken by the shorter way round.
         raw_waypoints: waypoints of the A* path (incl. start and goal).
         fk_evals: forward-kinematics evaluations of the query.
         vertices_valid: roadmap vertices valid under the occupancy.
@@ -159,6 +160,7 @@ class PlanStats:
     local_checks_failed: int = 0
     shortcut_checks: int = 0
     shortcuts: int = 0
+    unwrapped: int = 0
     raw_waypoints: int = 0
     fk_evals: int = 0
     vertices_valid: int = 0
@@ -1729,6 +1731,7 @@ class Roadmap:
                 PlanStatus.NO_PATH, empty, "no path on the roadmap under the current occupancy"
             )
         stats.raw_waypoints = path.shape[0]
+        path = self._unwrap(path, em, free, stats)
         path = self._shortcut(path, em, free, stats)
         return done(PlanStatus.OK, path)
 
@@ -1807,6 +1810,66 @@ class Roadmap:
                 continue
             return np.concatenate([qs[None], Q[ids], qg[None]], axis=0)
         return None
+
+    def _unwrap(
+        self,
+        path: NDArray[np.float64],
+        em: float,
+        free: Callable[[NDArray[np.float64], NDArray[np.float64], float], bool],
+        stats: PlanStats,
+    ) -> NDArray[np.float64]:
+        """Take each intermediate waypoint's joints by the shorter way round.
+
+        A revolute joint at ``q`` and at ``q ± 2π`` puts every link in the same place, and a
+        joint whose range exceeds a turn (a wrist) samples both; the roadmap's metric weights
+        the wrist lightly, so A* may route through a vertex a turn away and wind the wrist
+        out and back (17 rad of wrist travel on a 3-waypoint path, 11 s for a 2.6 s move).
+        Per joint, the intermediate waypoints' values are chosen among ``q``, ``q ± 2π``
+        (within the limits) to minimise the joint's total travel (a shortest path over the
+        waypoints, start and goal fixed: a section of the path a whole turn away is moved
+        back as one); the unwrapped path is kept only if every segment it changed is free
+        (checked like the shortcuts), else the A* path stands.
+        """
+        m = path.shape[0]
+        if m <= 2:
+            return path
+        lo, hi = self.robot.q_min, self.robot.q_max
+        turn = 2.0 * np.pi
+        P = path.copy()
+        offs = (-turn, 0.0, turn)
+        for j in range(P.shape[1]):
+            # Viterbi over the waypoints: cost[i, s] = least travel to waypoint i at offset s
+            cost = np.full((m, 3), np.inf)
+            back = np.zeros((m, 3), dtype=np.int64)
+            cost[0, 1] = 0.0
+            for i in range(1, m):
+                for si, o in enumerate(offs):
+                    if i == m - 1 and si != 1:
+                        continue  # the goal is fixed
+                    v = path[i, j] + o
+                    if not lo[j] <= v <= hi[j]:
+                        continue
+                    for sp, op in enumerate(offs):
+                        c = cost[i - 1, sp] + abs(v - (path[i - 1, j] + op))
+                        if c < cost[i, si]:
+                            cost[i, si] = c
+                            back[i, si] = sp
+            if not np.isfinite(cost[m - 1, 1]):
+                continue
+            si = 1
+            for i in range(m - 1, 0, -1):
+                P[i, j] = path[i, j] + offs[si]
+                si = int(back[i, si])
+        if np.array_equal(P, path):
+            return path
+        for i in range(m - 1):
+            if np.array_equal(P[i], path[i]) and np.array_equal(P[i + 1], path[i + 1]):
+                continue
+            margin = em if (i == 0 or i + 1 == m - 1) else self.config.margin_m
+            if not free(P[i], P[i + 1], margin):
+                return path
+        stats.unwrapped = int(np.any(P != path, axis=1).sum())
+        return P
 
     def _shortcut(
         self,

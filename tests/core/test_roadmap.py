@@ -441,3 +441,41 @@ def test_config_from_mapping():
         RoadmapConfig.from_mapping({"k": "ten"})
     with pytest.raises(ConfigError):
         RoadmapConfig(n_vertices=1)
+
+
+def test_unwrap_takes_a_section_a_turn_away_back_by_the_shorter_way(rm, home):
+    """A* may route through vertices a whole wrist turn away (the metric weights the wrist
+    lightly): the section is moved back by 2π as one, only when its segments are free."""
+    from multiflex_core.roadmap import PlanStats
+
+    r = rm.robot
+    j = 5
+    assert r.q_max[j] - r.q_min[j] > 2.0 * np.pi  # the wrist samples both twins
+    qs = np.clip(np.asarray(home, dtype=float), r.q_min, r.q_max)
+    qs[j] = 0.5 * (r.q_min[j] + r.q_max[j]) - 0.5
+    qg = qs.copy()
+    qg[j] -= 1.0
+    mid = np.linspace(qs, qg, 5)[1:-1].copy()
+    mid[:, j] += 2.0 * np.pi  # the same poses, a turn away
+    path = np.vstack([qs, mid, qg])
+    travel = lambda p: float(np.abs(np.diff(p[:, j])).sum())  # noqa: E731
+    checked = []
+
+    def free(a, b, margin):
+        checked.append((a.copy(), b.copy()))
+        return True
+
+    st = PlanStats()
+    out = rm._unwrap(path, 0.01, free, st)
+    np.testing.assert_allclose(out[1:-1, j], mid[:, j] - 2.0 * np.pi)
+    np.testing.assert_array_equal(out[:, :j], path[:, :j])
+    np.testing.assert_array_equal(out[[0, -1]], path[[0, -1]])
+    assert travel(out) < 1.0 + 1e-9 < travel(path)
+    assert st.unwrapped == 3 and len(checked) == 4  # every changed segment was checked
+    # a changed segment that is not free: the A* path stands
+    out2 = rm._unwrap(path, 0.01, lambda a, b, m: False, PlanStats())
+    np.testing.assert_array_equal(out2, path)
+    # nothing to unwrap: the same array back, no check spent
+    checked.clear()
+    straight = np.linspace(qs, qg, 5)
+    assert rm._unwrap(straight, 0.01, free, PlanStats()) is straight and not checked

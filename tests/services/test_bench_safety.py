@@ -313,6 +313,12 @@ STALLED_JOBS_FOUND = (
     # a refused idle park (not into a moving robot's planned path: tried, dropped) changed
     # the clearing poses that followed, and a three-robot RM detour ended in standoffs
     "job-tri-16ms-5109",
+    # 4 ms: A* routed a move from the discard station through roadmap vertices a whole wrist
+    # turn away (17 rad of joint-6 travel on a 3-waypoint path, 11 s for a 2.6 s move); the
+    # Global Planner now unwraps such a section by 2π
+    "job-deburr-4ms-5039",
+    "job-deburr-4ms-5465",
+    "job-deburr-4ms-201",
 )
 
 
