@@ -269,13 +269,8 @@ def test_reference_episodes_the_campaign_found_stay_clear(episode: str) -> None:
 def test_campaign_subset_has_no_violation_and_no_stall() -> None:
     """100 safety + 50 liveness episodes: 0 violations (monitor and coal), 0 stalled, 0 errors.
 
-    Not yet part of ``make test`` (marker ``campaign``; run it with ``make campaign``): it
-    fails today — adversarial full-speed reference lines into fixtures still end up to 9 mm
-    inside d_eq − μ at 4 and 16 ms (fast joints turn the closest point faster than the
-    barrier's deceleration assumption covers), and a few jobs still stall (about 1 in 300 in
-    the seeds tried: an RM on a wrist-winding roadmap path tracked at a quarter speed; see
-    deploy/safety.md "Liveness").
-    Issues 10 and 11 stay open until it passes; it joins ``make test`` then."""
+    Part of ``make test`` (marker ``campaign``: ``make campaign`` runs it alone); the full
+    campaign (``multiflex bench safety``, 3,000 episodes) is the benchmark behind it."""
     from services.bench.episodes import CELLS, CellContext
     from services.bench.safety import run_campaign
 
