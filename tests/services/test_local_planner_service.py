@@ -420,13 +420,17 @@ def test_rejected_setpoint_stops_commanding_and_auto_reset_recovers(cell: CellCo
         assert f[3] == seq and f[5] == Detail.SETPOINT_REJECTED and f[7] & 1  # JOINT_LIMIT
         assert loop.mode[0] == LinkMode.STOPPED and loop.lp.active_seq(0) == 0
         sent = links[0].counters.sent
-        assert emus[0].counters.rejected_limit == 1  # exactly one: no stream after it
+        # the rejected setpoint, and at most the one already in flight: the emulator's
+        # fault report and the loop's next period race across threads (a CI run on the
+        # 2-core machine saw the report land after the next send); none once it landed
+        rejected = emus[0].counters.rejected_limit
+        assert 1 <= rejected <= 2
         # the watchdog brings the robot to rest, auto_reset clears the controller, resync
         r.wait_for(lambda: r.events(0, EventKind.RECOVERED), 5.0, "RECOVERED")
         assert emus[0].status == ControllerStatus.OK and not emus[0].faults
         assert emus[0].counters.watchdog_trips == 1
         time.sleep(0.1)
-        assert links[0].counters.sent > sent and emus[0].counters.rejected_limit == 1
+        assert links[0].counters.sent > sent and emus[0].counters.rejected_limit == rejected
         assert loop.mode[1] == LinkMode.ACTIVE and emus[1].counters.rejected_limit == 0
     finally:
         if loop is not None:
