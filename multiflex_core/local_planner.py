@@ -429,6 +429,18 @@ def _collect_pairs(
 
 
 @numba.njit(cache=True)
+def _stop_time(dq: NDArray[np.float64], ddq_max: NDArray[np.float64]) -> float:
+    """Time [s] to stop every joint in proportion at the acceleration limits:
+    ``max_j |q̇_j| / q̈_max,j``."""
+    t = 0.0
+    for j in range(dq.shape[0]):
+        tj = abs(dq[j]) / ddq_max[j]
+        if tj > t:
+            t = tj
+    return t
+
+
+@numba.njit(cache=True)
 def _relax_rows(
     n: int,
     src: NDArray[np.int64],
@@ -478,11 +490,7 @@ def _relax_rows(
     lo = work[2]
     hi = work[3]
     xp = work[4]
-    t_s = 0.0  # proportional stop: every joint braked in proportion to its velocity
-    for j in range(6):
-        tj = abs(dq[j]) / ddq_max[j]
-        if tj > t_s:
-            t_s = tj
+    t_s = _stop_time(dq, ddq_max)  # proportional stop: every joint braked in proportion
     keep = 1.0 - T / t_s if t_s > T else 0.0
     for j in range(6):
         a = ddq_max[j] * T
@@ -934,18 +942,6 @@ def _speed_bounds(
         v += lever[j] * abs(dq[j])
         a += lever[j] * ddq_max[j]
     return v, a
-
-
-@numba.njit(cache=True)
-def _stop_time(dq: NDArray[np.float64], ddq_max: NDArray[np.float64]) -> float:
-    """Time [s] to stop every joint in proportion at the acceleration limits:
-    ``max_j |q̇_j| / q̈_max,j``."""
-    t = 0.0
-    for j in range(dq.shape[0]):
-        tj = abs(dq[j]) / ddq_max[j]
-        if tj > t:
-            t = tj
-    return t
 
 
 @numba.njit(cache=True)
