@@ -56,7 +56,7 @@ build) that is ready when it exits with status 0.
 Zenoh
 -----
 The supervisor's own session is the *hub* of the loopback peer mesh (see
-:mod:`services.bridge`): it listens on ``tcp/127.0.0.1:<port>`` (the base config's
+:mod:`services.common.bridge`): it listens on ``tcp/127.0.0.1:<port>`` (the base config's
 connect port, 7447 by default, or ``--port``; 0 = a free port) and writes
 ``<run_dir>/zenoh.json5`` for children and clients (the base config plus "listen on an
 ephemeral loopback port, connect to the hub"). A base config that is not in peer
@@ -509,7 +509,7 @@ class Supervisor:
         Returns:
             ``(session, hub_port or None, child_config_path)``.
         """
-        from services import bridge as br  # infrastructure, not a service
+        from services.common import bridge as br  # infrastructure, not a service
 
         base_cfg = br.load_config(zenoh_base)
         mode = json.loads(base_cfg.get_json("mode") or '"peer"')
@@ -532,7 +532,7 @@ class Supervisor:
     async def run(self) -> int:
         """Start, supervise, stop. Returns the exit status (0 clean, 1 failed start-up /
         critical failure, 130 forced)."""
-        from services import bridge as br
+        from services.common import bridge as br
 
         loop = asyncio.get_running_loop()
         self.run_dir.mkdir(parents=True, exist_ok=True)

@@ -922,7 +922,7 @@ def main(argv: list[str] | None = None) -> int:
     import signal
     import threading
 
-    from services import bridge as br
+    from services.common import bridge as br
 
     p = argparse.ArgumentParser(prog="python -m services.recorder", description=main.__doc__)
     p.add_argument("--cell", type=Path, required=True, help="cell TOML (for its name)")

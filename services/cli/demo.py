@@ -381,7 +381,7 @@ def run(args: argparse.Namespace) -> int:
         say("all processes ready; submitting the job")
 
         async def go() -> int:
-            from services.bridge import Bridge
+            from services.common.bridge import Bridge
 
             async with Bridge.open(run_dir / "zenoh.json5") as bridge:
                 if not await wait_for_service(bridge, cell_name, "planner", 30.0):

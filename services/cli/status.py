@@ -246,7 +246,7 @@ def run(args: argparse.Namespace) -> int:
     listen = max(0.2, min(float(args.listen), 60.0))
 
     async def main() -> dict[str, Any]:
-        from services.bridge import Bridge
+        from services.common.bridge import Bridge
 
         async with Bridge.open(zcfg) as bridge:
             await asyncio.sleep(0.3)  # let the session join the mesh

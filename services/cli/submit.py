@@ -26,7 +26,7 @@ from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:  # pragma: no cover
     from multiflex_core.protocol.messages import JobStatus
-    from services.bridge import Bridge
+    from services.common.bridge import Bridge
 
 DEFAULT_RUN_DIR = Path(".multiflex") / "run"
 
@@ -381,7 +381,7 @@ def run(args: argparse.Namespace) -> int:
     zcfg = resolve_zenoh_config(args.zenoh_config, args.run_dir)
 
     async def main() -> int:
-        from services.bridge import Bridge
+        from services.common.bridge import Bridge
 
         async with Bridge.open(zcfg) as bridge:
             if not await wait_for_service(bridge, cell, "planner", args.connect_timeout):

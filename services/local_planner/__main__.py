@@ -269,7 +269,7 @@ def _main(args: argparse.Namespace) -> int:
     from controller_emu.link import ControllerLink
     from multiflex_core.clock import MonotonicClock
     from multiflex_core.local_planner import LocalPlanner, LocalPlannerConfig
-    from services.bridge import Bridge, merge_overrides
+    from services.common.bridge import Bridge, merge_overrides
 
     from .rt_loop import RTLoop, RTLoopConfig, default_spin_s, default_switch_interval_s
     from .service import LocalPlannerService, ServiceConfig

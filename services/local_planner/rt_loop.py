@@ -21,7 +21,7 @@ Hand-over (no locks, no blocking in the loop):
 
 * in: :class:`PlanInbox` — a Zenoh callback decodes and validates a plan (shape,
   finiteness, joint limits, robot, seq) and puts it into that robot's
-  :class:`~services.bridge.LatestSlot`; a bad plan never reaches the loop.
+  :class:`~services.common.bridge.LatestSlot`; a bad plan never reaches the loop.
 * out: a ``collections.deque(maxlen=ring_size)`` of plain tuples (``OUT_STATE`` /
   ``OUT_EVENT`` / ``OUT_LOG``), appended by the loop, drained and published by an
   asyncio task; a full ring drops the oldest item and counts it. The consumer is woken
@@ -88,7 +88,7 @@ from multiflex_core.local_planner import (
 )
 from multiflex_core.protocol import datagram as dg
 from multiflex_core.protocol.messages import EventKind, PlanMsg, RobotEvent, RobotStatus
-from services.bridge import LatestSlot
+from services.common.bridge import LatestSlot
 
 if TYPE_CHECKING:  # pragma: no cover
     from multiflex_core.robot import RobotModel

@@ -62,7 +62,7 @@ import zenoh
 
 from multiflex_core.protocol import keys
 from multiflex_core.protocol.messages import EventKind, RobotEvent, RobotStateMsg, Telemetry
-from services.bridge import Bridge
+from services.common.bridge import Bridge
 
 from .rt_loop import (
     OUT_EVENT,

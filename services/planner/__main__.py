@@ -74,7 +74,7 @@ def build_parser() -> argparse.ArgumentParser:
 async def _main(args: argparse.Namespace) -> int:
     from multiflex_core.cell import load_cell
     from multiflex_core.clock import MonotonicClock
-    from services.bridge import Bridge
+    from services.common.bridge import Bridge
     from services.journal import AsyncJobJournal
     from services.planner.service import PlannerService, PlannerServiceConfig
 

@@ -108,7 +108,7 @@ from multiflex_core.clock import Clock, MonotonicClock
 from multiflex_core.errors import MultiflexError, ProtocolError
 from multiflex_core.protocol import keys
 from multiflex_core.protocol import messages as m
-from services.bridge import Bridge, Received
+from services.common.bridge import Bridge, Received
 from services.journal import AsyncJobJournal, JournalError
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -380,7 +380,7 @@ class PlannerService:
 
     Args:
         cell: the loaded cell.
-        bridge: an open :class:`~services.bridge.Bridge`.
+        bridge: an open :class:`~services.common.bridge.Bridge`.
         journal: an open :class:`~services.journal.AsyncJobJournal`.
         clock: monotonic time source.
         config: settings.

@@ -281,7 +281,7 @@ class SoakRunner:
     # ------------------------------------------------------------------ observing
 
     async def _observe(self, stack: Any) -> None:
-        from services.bridge import Bridge
+        from services.common.bridge import Bridge
 
         loop = asyncio.get_running_loop()
         async with Bridge.open(self.run_dir / "zenoh.json5") as bridge:

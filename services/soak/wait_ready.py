@@ -31,8 +31,8 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
 
     async def go() -> bool:
-        from services.bridge import Bridge
         from services.cli.submit import wait_planner_ready
+        from services.common.bridge import Bridge
 
         async with Bridge.open(args.zenoh_config) as bridge:
             return await wait_planner_ready(bridge, args.cell_name, args.service, args.timeout)

@@ -84,7 +84,7 @@ class Client:
     """A Zenoh client of the stack on its own asyncio loop thread (for sync tests)."""
 
     def __init__(self, zenoh_config: Path) -> None:
-        from services.bridge import Bridge
+        from services.common.bridge import Bridge
 
         self.loop = asyncio.new_event_loop()
         self.thread = threading.Thread(target=self.loop.run_forever, daemon=True)

@@ -35,7 +35,7 @@ from multiflex_core.protocol.messages import (
     SubtaskType,
     Telemetry,
 )
-from services import bridge as br
+from services.common import bridge as br
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(180)]
 

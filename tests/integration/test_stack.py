@@ -107,8 +107,8 @@ def _zcfg(stack: Any) -> Path:
 
 
 async def _submit_raw(stack: Any, payload: bytes) -> Any:
-    from services.bridge import Bridge
     from services.cli.submit import wait_for_service
+    from services.common.bridge import Bridge
 
     async with Bridge.open(_zcfg(stack)) as bridge:
         assert await wait_for_service(bridge, "deburr", "planner", 30.0)

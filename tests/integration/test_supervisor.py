@@ -30,7 +30,7 @@ REPO = Path(__file__).resolve().parents[2]
 GOOD = textwrap.dedent(
     """
     import signal, sys, threading
-    from services import bridge as br
+    from services.common import bridge as br
     from multiflex_core.protocol import keys
     cfg, cell, name = sys.argv[1:4]
     stop = threading.Event()
@@ -51,7 +51,7 @@ GOOD = textwrap.dedent(
 STUBBORN = textwrap.dedent(
     """
     import signal, subprocess, sys, time
-    from services import bridge as br
+    from services.common import bridge as br
     from multiflex_core.protocol import keys
     cfg, cell, name, pidfile = sys.argv[1:5]
     signal.signal(signal.SIGTERM, signal.SIG_IGN)  # must be SIGKILLed
@@ -66,7 +66,7 @@ STUBBORN = textwrap.dedent(
 HANG = textwrap.dedent(
     """
     import sys, time
-    from services import bridge as br
+    from services.common import bridge as br
     from multiflex_core.protocol import keys
     cfg, cell, name = sys.argv[1:4]
     s = br.open_session(cfg)

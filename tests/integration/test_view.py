@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from services import bridge as br
+from services.common import bridge as br
 
 REPO = Path(__file__).resolve().parents[2]
 CELL = REPO / "deploy" / "cells" / "deburr.toml"

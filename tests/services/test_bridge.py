@@ -19,7 +19,7 @@ import zenoh
 from multiflex_core.errors import ProtocolError
 from multiflex_core.protocol import keys
 from multiflex_core.protocol import messages as m
-from services import bridge as br
+from services.common import bridge as br
 
 REPO = Path(__file__).resolve().parents[2]
 CELL = "bt"
@@ -271,7 +271,7 @@ async def test_subscribe_latest_decodes_on_arrival(pair) -> None:
 _PEER_SCRIPT = textwrap.dedent(
     """
     import sys, time, zenoh
-    from services import bridge as br
+    from services.common import bridge as br
     port, name, n = int(sys.argv[1]), sys.argv[2], int(sys.argv[3])
     s = br.open_session(None, br.peer_overrides(port))
     got = set()

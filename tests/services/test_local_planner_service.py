@@ -44,7 +44,7 @@ from multiflex_core.protocol.messages import (
     SubtaskType,
     Telemetry,
 )
-from services import bridge as br
+from services.common import bridge as br
 from services.local_planner.rt_loop import (
     OUT_EVENT,
     OUT_STATE,

@@ -29,7 +29,7 @@ from multiflex_core.clock import MonotonicClock
 from multiflex_core.protocol import keys
 from multiflex_core.protocol import messages as m
 from multiflex_core.roadmap import PlanStatus
-from services import bridge as br
+from services.common import bridge as br
 from services.journal import AsyncJobJournal, JobJournal
 from services.planner.service import PlannerService, PlannerServiceConfig
 
@@ -483,8 +483,8 @@ async def test_stop_mid_job_fails_it_and_queued_jobs_survive(stack: Stack) -> No
 
 
 async def test_cell_monitor_measures_from_states_and_plans(stack: Stack) -> None:
-    """controller_emu.monitor: clearance from the measured states, reactive flag from plans."""
-    from controller_emu.monitor import CellMonitor, MonitorConfig
+    """services.monitor: clearance from the measured states, reactive flag from plans."""
+    from services.monitor.service import CellMonitor, MonitorConfig
 
     hub = stack.hub
     stack.lp.ack = False

@@ -18,7 +18,7 @@ import pytest
 from multiflex_core.errors import ProtocolError
 from multiflex_core.protocol import keys
 from multiflex_core.protocol import messages as m
-from services import bridge as br
+from services.common import bridge as br
 from services.recorder import (
     McapRecorder,
     iter_recording,

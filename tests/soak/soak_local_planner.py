@@ -46,7 +46,7 @@ from multiflex_core.protocol.messages import (  # noqa: E402
     RobotEvent,
     SubtaskType,
 )
-from services import bridge as br  # noqa: E402
+from services.common import bridge as br  # noqa: E402
 
 CELL_FILE = REPO / "deploy" / "cells" / "deburr.toml"
 STRESS = "import os\nos.sched_setaffinity(0, {0})\nwhile True:\n    pass\n"

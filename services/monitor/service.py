@@ -1,6 +1,6 @@
 """The independent cell monitor: real clearance from what the controllers report.
 
-``python -m controller_emu.monitor --cell CELL.toml --zenoh-config Z.json5 --name monitor``
+``python -m services.monitor --cell CELL.toml --zenoh-config Z.json5 --name monitor``
 
 It never sees a plan's geometry or a planner's model: it builds its *own* robot models
 from the cell file and recomputes every robot's capsules from the **measured** joint
@@ -51,9 +51,9 @@ from multiflex_core.protocol import messages as m
 
 if TYPE_CHECKING:  # pragma: no cover
     from multiflex_core.cell import CellConfig
-    from services.bridge import Bridge
+    from services.common.bridge import Bridge
 
-log = logging.getLogger("controller_emu.monitor")
+log = logging.getLogger("services.monitor")
 
 __all__ = ["CellMonitor", "MonitorConfig", "main"]
 
@@ -101,7 +101,7 @@ class CellMonitor:
 
     Args:
         cell: the cell (robots, statics, ``[local_planner] d_eq, mu, d_react``).
-        bridge: an open :class:`services.bridge.Bridge`.
+        bridge: an open :class:`services.common.bridge.Bridge`.
         clock: monotonic time source.
         config: settings.
     """
@@ -422,7 +422,7 @@ def _fmt(x: float) -> str:
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
-        prog="python -m controller_emu.monitor",
+        prog="python -m services.monitor",
         description="independent cell monitor: clearance from the controllers' measured states",
     )
     p.add_argument("--cell", type=Path, required=True, help="cell TOML")
@@ -454,7 +454,7 @@ async def _main(args: argparse.Namespace) -> int:
     from dataclasses import replace
 
     from multiflex_core.cell import load_cell
-    from services.bridge import Bridge
+    from services.common.bridge import Bridge
 
     cell = load_cell(args.cell)
     cfg = MonitorConfig.from_cell(cell, args.name)

@@ -1,0 +1,1 @@
+"""Shared infrastructure of the services: the asyncio <-> Zenoh bridge (one floor below the services)."""

@@ -1,0 +1,1 @@
+"""The independent cell monitor process (``python -m services.monitor``)."""
