@@ -217,26 +217,23 @@ def expand(text: str, values: Mapping[str, str], where: str) -> str:
 
 
 def read_cell(path: str | Path) -> tuple[str, tuple[str, ...]]:
-    """Cell name and robot names from a cell TOML (``[cell] name``, ``[[robots]] name``).
+    """Cell name and robot names of a cell TOML, parsed and validated by
+    :func:`multiflex_core.cell.load_cell` (the one cell reader).
 
     Raises:
-        ConfigError: if the file is missing, not TOML, or lacks the names.
+        ConfigError: if the file is missing, not TOML, not a valid cell, or a name is not
+            usable in a Zenoh key.
     """
+    from multiflex_core.cell import load_cell
+
     p = Path(path)
-    try:
-        data = tomllib.loads(p.read_text())
-    except (OSError, tomllib.TOMLDecodeError) as exc:
-        raise ConfigError(str(p), f"cannot read the cell file: {exc}") from exc
-    name = data.get("cell", {}).get("name")
-    if not keys.is_valid_name(name):
-        raise ConfigError(f"{p}: [cell] name", f"missing or not a valid name: {name!r}")
-    robots = []
-    for i, r in enumerate(data.get("robots", [])):
-        rn = r.get("name") if isinstance(r, dict) else None
+    cell = load_cell(p)
+    if not keys.is_valid_name(cell.name):
+        raise ConfigError(f"{p}: [cell] name", f"not a valid name: {cell.name!r}")
+    for i, rn in enumerate(cell.robot_names):
         if not keys.is_valid_name(rn):
-            raise ConfigError(f"{p}: robots[{i}].name", f"missing or not a valid name: {rn!r}")
-        robots.append(rn)
-    return name, tuple(robots)
+            raise ConfigError(f"{p}: robots[{i}].name", f"not a valid name: {rn!r}")
+    return cell.name, cell.robot_names
 
 
 def load_manifest(

@@ -118,7 +118,7 @@ def cell_with_free_ports(src: Path, dst: Path) -> Path:
         used.add(p)
         return mt.group(1) + str(p)
 
-    text = re.sub(r"(?m)^(\s*udp_port\s*=\s*)\d+", port, text)
+    text = re.sub(r"(?m)^(\s*(?:udp_)?port\s*=\s*)\d+", port, text)  # [robots.controller] port
     dst.parent.mkdir(parents=True, exist_ok=True)
     dst.write_text(text)
     a, b = load_cell(src), load_cell(dst)
