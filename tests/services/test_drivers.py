@@ -420,3 +420,29 @@ def test_emulator_counts_missing_and_late_answers() -> None:
     finally:
         for e in emu:
             e.stop()
+
+
+def test_emulator_command_line_takes_pacing_and_watchdog_from_the_cell(tmp_path: Path) -> None:
+    from controller_emu.__main__ import build_parser, make_emulator
+
+    text = CELL_FILE.read_text().replace("../robots/", str(REPO / "deploy" / "robots") + "/")
+    text = text.replace("port = 47101", 'port = 0\nwatchdog_periods = 7\npacing = "controller"', 1)
+    text = text.replace("port = 47102", "port = 0", 1)  # free ports: never a shipped one
+    cell = tmp_path / "cell.toml"
+    cell.write_text(text)
+    for argv, want in (
+        ([], ("controller", 7)),
+        (["--pacing", "loop", "--watchdog-periods", "4"], ("loop", 4)),
+    ):
+        emu = make_emulator(
+            build_parser().parse_args(["--cell", str(cell), "--robot", "r1", *argv])
+        )
+        try:
+            assert (emu.pacing, emu.cfg.watchdog_periods) == want
+        finally:
+            emu.stop()
+    emu = make_emulator(build_parser().parse_args(["--cell", str(cell), "--robot", "r2"]))
+    try:
+        assert (emu.pacing, emu.cfg.watchdog_periods) == ("loop", 3) and emu.port > 0
+    finally:
+        emu.stop()
