@@ -329,9 +329,9 @@ class LocalPlannerService:
         for sub in self._plan_subs:
             if not sub.poll(_PLAN_QUEUE, until, now) and now() >= until:
                 return False
-        sub = self._planner_sub
-        if sub is not None:
-            sub.poll(_LIVELINESS_QUEUE)
+        planner_sub = self._planner_sub
+        if planner_sub is not None:
+            planner_sub.poll(_LIVELINESS_QUEUE)
         return True
 
     def _on_plan_error(self, i: int, exc: Exception) -> None:

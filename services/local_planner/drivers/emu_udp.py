@@ -409,7 +409,9 @@ class EmuUdpDriver:
         self._echo_t = 0.0
         self._rlist = [client]
         # hot path: a loop-paced write is the client's send itself (no extra call layer)
-        self.write = client.send_setpoint if cfg.pacing == Pacing.LOOP else self._write_echo
+        self.write = (  # type: ignore[method-assign]
+            client.send_setpoint if cfg.pacing == Pacing.LOOP else self._write_echo
+        )
 
     # ------------------------------------------------------------------ lifecycle
 
