@@ -110,7 +110,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from numpy.typing import NDArray
 
-from .tasks import SubtaskType
+from .subtasks import SEMANTICS, Reservation, SubtaskType, is_reactive
 
 if TYPE_CHECKING:  # pragma: no cover
     from .global_planner import GlobalPlanner
@@ -127,11 +127,6 @@ __all__ = [
     "WaitInfo",
     "WaitReason",
 ]
-
-
-def is_reactive(kind: SubtaskType) -> bool:
-    """Whether the local planner keeps collision constraints on for this sub-task type."""
-    return kind in (SubtaskType.IDLE, SubtaskType.RM)
 
 
 class WaitReason(enum.Enum):
@@ -543,11 +538,13 @@ class MotionCoordinator:
 
     def _request_volume(self, s: _Slot, req: MotionRequest) -> NDArray[np.bool_] | None:
         half = 0.5 * self.cfg.inflate_m
-        if req.kind in (SubtaskType.IDLE,):
+        reservation = SEMANTICS[req.kind].reservation  # DESIGN.md's table (subtasks.py)
+        if reservation is Reservation.NONE:
             return None
-        if req.kind == SubtaskType.RM:
+        if reservation is Reservation.GOAL:
             assert req.q_goal is not None
             return self._volume(s, req.q_goal, half)
+        # SWEPT (the path) / POSE (the current pose, or the action's swept volume)
         vol_path = req.volume_path if req.volume_path is not None else req.path
         if vol_path is None:
             vol_path = s.q[None, :]
@@ -743,7 +740,7 @@ class MotionCoordinator:
             self._wait(s, rep, reason, blockers)
             return
 
-        if req.kind == SubtaskType.RM:
+        if SEMANTICS[req.kind].global_path:  # RM: the Global Planner's path
             path = self._plan_rm(s, req, rep)
             if path is None:
                 return

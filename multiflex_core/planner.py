@@ -69,15 +69,41 @@ from numpy.typing import NDArray
 
 from .coordinator import CoordinatorConfig, MotionCoordinator, MotionRequest, PlanCommand
 from .resolver import ResolveError, Resolver, ResolverConfig
+from .subtasks import SubtaskType, is_reactive
 from .task_planner import PriorityRule, TaskPlanner, TaskState
-from .tasks import JobSpec, SubtaskType
+from .tasks import JobSpec
 
 if TYPE_CHECKING:  # pragma: no cover
+    from .cell import CellConfig
     from .global_planner import GlobalPlanner
     from .robot import RobotModel
     from .voxels import VoxelGrid
 
-__all__ = ["CellPlanner", "PlannerConfig", "TimelineEntry"]
+__all__ = ["INFLATE_MARGIN_M", "CellPlanner", "PlannerConfig", "TimelineEntry", "interlock_zone_of"]
+
+INFLATE_MARGIN_M = 0.01
+"""The Motion Coordinator compares volumes inflated by ``d_eq`` + this [m] unless the cell's
+``[planner] inflate_m`` says otherwise (:meth:`CellPlanner.for_cell`)."""
+
+
+def interlock_zone_of(
+    cell: CellConfig,
+) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
+    """The shared zone for the interlock baseline: the cell's ``[planner] interlock_zone``
+    (``{lo = [...], hi = [...]}``) or, by default, the slab between the robot bases
+    (a sixth of their distance on each side of the middle)."""
+    z = cell.planner.get("interlock_zone") if hasattr(cell.planner, "get") else None
+    if isinstance(z, dict) and "lo" in z and "hi" in z:
+        return tuple(float(v) for v in z["lo"]), tuple(float(v) for v in z["hi"])  # type: ignore[return-value]
+    bases = np.array([r.base_xyz for r in cell.robots])
+    mid = bases.mean(axis=0)
+    half = max(0.10, float(np.linalg.norm(bases[0] - bases[-1])) / 6.0) if len(bases) > 1 else 0.2
+    axis = int(np.argmax(np.abs(bases[0] - bases[-1]))) if len(bases) > 1 else 0
+    lo = [-10.0, -10.0, -10.0]
+    hi = [10.0, 10.0, 10.0]
+    lo[axis] = float(mid[axis] - half)
+    hi[axis] = float(mid[axis] + half)
+    return (lo[0], lo[1], lo[2]), (hi[0], hi[1], hi[2])
 
 
 @dataclass(frozen=True, slots=True)
@@ -234,6 +260,69 @@ class CellPlanner:
         self._so_retries: dict[tuple[str, str, int], int] = {}
         self.handoffs: list[dict[str, Any]] = []
 
+    @classmethod
+    def for_cell(
+        cls,
+        cell: CellConfig,
+        job: JobSpec,
+        planners: Mapping[str, GlobalPlanner],
+        *,
+        models: Mapping[str, RobotModel] | None = None,
+        cycle_s: float | None = None,
+        mode: str = "multiflex",
+        event_times: Mapping[str, float] | None = None,
+        d_eq: float | None = None,
+    ) -> CellPlanner:
+        """The planner of a cell, wired from the cell file — the one wiring that the lockstep
+        simulation and the planner service share.
+
+        From the cell: the voxel grid, every robot's priority and parking (home)
+        configuration, the station poses, and the coordinator's inflations —
+        ``[planner] inflate_m`` (default ``d_eq`` + :data:`INFLATE_MARGIN_M`) and
+        ``body_inflate_m`` (default ``d_eq``), ``d_eq`` of ``[local_planner]``; with
+        ``mode = "interlock"`` the shared zone (:func:`interlock_zone_of`).
+
+        Args:
+            cell: the cell.
+            job: the validated job.
+            planners: one Global Planner per robot that runs (their order is kept).
+            models: the planner side's robot models by name (default: each planner's
+                ``robot``, else a model built from the cell); robots = these names.
+            cycle_s: planning cycle [s] (default: the cell's ``[planner] cycle_ms``, else
+                40 ms).
+            mode: ``multiflex`` | ``single`` | ``interlock`` (:class:`PlannerConfig`).
+            event_times: event name → firing time [s] (default: the job's ``at_s``).
+            d_eq: the local planner's equilibrium distance [m] (default: the cell's
+                ``[local_planner]``).
+        """
+        if d_eq is None:
+            from .local_planner import LocalPlannerConfig
+
+            d_eq = LocalPlannerConfig.from_mapping(dict(cell.local_planner)).d_eq
+        if models is None:
+            models = {}
+            for n in planners:
+                model = getattr(planners[n], "robot", None)
+                models[n] = model if model is not None else cell.build_robot(n)
+        if cycle_s is None:
+            cycle_s = float(cell.planner.get("cycle_ms", 40.0)) / 1000.0
+        coord = CoordinatorConfig(
+            inflate_m=float(cell.planner.get("inflate_m", d_eq + INFLATE_MARGIN_M)),
+            body_inflate_m=float(cell.planner.get("body_inflate_m", d_eq)),
+            interlock_zone=interlock_zone_of(cell) if mode == "interlock" else None,
+        )
+        return cls(
+            job,
+            models,
+            planners,
+            cell.grid(),
+            {n: cell.robot(n).priority for n in models},
+            {n: cell.robot(n).home_q() for n in models},
+            lambda s: cell.station(s).pose(),
+            PlannerConfig(cycle_s=cycle_s, mode=mode, coordinator=coord),
+            event_times=event_times,
+        )
+
     # ------------------------------------------------------------------ inputs
     def _note(self, text: str) -> None:
         if len(self.log) < 10_000:
@@ -366,7 +455,7 @@ class CellPlanner:
                 )
                 st.seq = c.seq
                 req = st.request
-                kind = SubtaskType(int(c.kind))
+                kind = SubtaskType(c.kind)
                 st.open_entry = TimelineEntry(
                     c.robot,
                     c.task_id,
@@ -499,7 +588,7 @@ class CellPlanner:
                 total = 0.0
                 subs = task.resolved_subtasks(robot)
                 for k, st in enumerate(subs):
-                    label = st.label or st.action or SubtaskType(int(st.type)).label
+                    label = st.label or st.action or SubtaskType(st.type).label
                     where = f"task '{task.id}' sub-task {k + 1} ('{label}') on robot '{robot}'"
                     try:
                         req = res.resolve(robot, task, k, q)
@@ -631,11 +720,10 @@ class CellPlanner:
         if a is None or a.task_id != task_id:
             return
         st = self._st[robot]
-        done_kinds = {SubtaskType(int(x.type)) for x in a.subtasks[:idx]}
         reversible = (
             not tp.is_pinned(task_id)
             and not bool(getattr(self.models[robot], "holding", False))
-            and done_kinds <= {SubtaskType.RM, SubtaskType.IDLE}
+            and all(is_reactive(x.type) for x in a.subtasks[:idx])  # only reactive sub-tasks
             and len(tp.allowed(task_id)) > 1
         )
         if not reversible:
@@ -782,7 +870,7 @@ class CellPlanner:
             robots[r] = {
                 "task": st.request.task_id if st.request else "",
                 "subtask": st.request.subtask_index if st.request else -1,
-                "type": SubtaskType(int(st.request.kind)).label if st.request else "",
+                "type": SubtaskType(st.request.kind).label if st.request else "",
                 "waiting": w is not None,
                 "wait_reason": w.reason.value if w else "",
                 "waiting_for": list(w.waiting_for) if w else [],

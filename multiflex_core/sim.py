@@ -47,7 +47,6 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .clock import VirtualClock
-from .coordinator import CoordinatorConfig
 from .local_planner import (
     LocalPlanner,
     LocalPlannerConfig,
@@ -56,7 +55,7 @@ from .local_planner import (
     RobotPhase,
 )
 from .monitor import ClearanceMonitor
-from .planner import CellPlanner, PlannerConfig
+from .planner import CellPlanner, interlock_zone_of
 from .plant import PlantParams, PlantState, step
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -294,26 +293,6 @@ class SimResult:
     separation_series: list[tuple[float, float, float]] = field(default_factory=list)
 
 
-def interlock_zone_of(
-    cell: CellConfig,
-) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
-    """The shared zone for the interlock baseline: the cell's ``[planner] interlock_zone``
-    (``{lo = [...], hi = [...]}``) or, by default, the slab between the robot bases
-    (a sixth of their distance on each side of the middle)."""
-    z = cell.planner.get("interlock_zone") if hasattr(cell.planner, "get") else None
-    if isinstance(z, dict) and "lo" in z and "hi" in z:
-        return tuple(float(v) for v in z["lo"]), tuple(float(v) for v in z["hi"])  # type: ignore[return-value]
-    bases = np.array([r.base_xyz for r in cell.robots])
-    mid = bases.mean(axis=0)
-    half = max(0.10, float(np.linalg.norm(bases[0] - bases[-1])) / 6.0) if len(bases) > 1 else 0.2
-    axis = int(np.argmax(np.abs(bases[0] - bases[-1]))) if len(bases) > 1 else 0
-    lo = [-10.0, -10.0, -10.0]
-    hi = [10.0, 10.0, 10.0]
-    lo[axis] = float(mid[axis] - half)
-    hi[axis] = float(mid[axis] + half)
-    return (lo[0], lo[1], lo[2]), (hi[0], hi[1], hi[2])
-
-
 def station_configs(
     cell: CellConfig,
     models: dict[str, RobotModel],
@@ -411,28 +390,21 @@ class Simulation:
                 plan_models[n] = planners[n].robot
         self.global_planners = planners
         park = {n: cell.robot(n).home_q() for n in self.names}
-        prio = {n: cell.robot(n).priority for n in self.names}
-        coord = CoordinatorConfig(
-            inflate_m=float(cell.planner.get("inflate_m", lp_cfg.d_eq + 0.01)),
-            body_inflate_m=float(cell.planner.get("body_inflate_m", lp_cfg.d_eq)),
-            interlock_zone=interlock_zone_of(cell) if cfg.mode == "interlock" else None,
-        )
         rng = np.random.default_rng(cfg.seed)
         event_times = {
             e.name: float(e.at_s)
             + (float(rng.uniform(0.0, cfg.arrival_jitter_s)) if e.at_s > 0 else 0.0)
             for e in job.timed_events
         }
-        self.planner = CellPlanner(
+        self.planner = CellPlanner.for_cell(
+            cell,
             job,
-            plan_models,
             planners,
-            cell.grid(),
-            prio,
-            park,
-            lambda s: cell.station(s).pose(),
-            PlannerConfig(cycle_s=self.cycle_s, mode=cfg.mode, coordinator=coord),
+            models=plan_models,
+            cycle_s=self.cycle_s,
+            mode=cfg.mode,
             event_times=event_times,
+            d_eq=lp_cfg.d_eq,
         )
         self.local = LocalPlanner(lp_models, statics, lp_cfg)
         self.monitor = ClearanceMonitor(

@@ -106,7 +106,7 @@ import re
 import tomllib
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field, replace
-from enum import Enum, IntEnum
+from enum import Enum
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -115,6 +115,7 @@ from numpy.typing import NDArray
 
 from multiflex_core.errors import DependencyCycleError, JobSpecError, JointLimitError
 from multiflex_core.geometry import rpy_to_matrix as _rpy_to_matrix
+from multiflex_core.subtasks import SubtaskType
 
 __all__ = [
     "MAX_DEPENDENCIES",
@@ -170,20 +171,6 @@ _ROBOT = "{robot}"
 
 
 # ----------------------------------------------------------------------------- model
-class SubtaskType(IntEnum):
-    """The paper's four sub-task types (Sec. III-B)."""
-
-    IDLE = 0
-    RM = 1
-    NRM = 2
-    NMA = 3
-
-    @property
-    def label(self) -> str:
-        """The name used in job files and timelines (``"Idle"``, ``"RM"``, ...)."""
-        return "Idle" if self is SubtaskType.IDLE else self.name
-
-
 class GoalKind(Enum):
     """How a goal is given."""
 

@@ -671,25 +671,11 @@ class SimRecorder:
             self._orig_on_done(robot, seq, t, outcome)
 
     def _write_plan(self, c: Any, t: float) -> None:
-        from multiflex_core.tasks import SubtaskType as CoreType
-
         assert self.rec is not None
         r = c.robot
         self._plan_seq[r] = int(c.seq)
         try:
-            msg = m.PlanMsg(
-                robot=r,
-                seq=int(c.seq),
-                job_id=self.job_id,
-                task_id=str(c.task_id)[: m.MAX_ID_LEN],
-                subtask_index=max(0, int(c.subtask_index)),
-                subtask=m.SubtaskType(CoreType(int(c.kind)).label),
-                path=np.ascontiguousarray(c.path, dtype=np.float64).reshape(-1, 6),
-                speed_scale=min(1.0, max(1e-6, float(c.speed_scale))),
-                duration_s=max(0.0, float(c.duration_s)),
-                holding=self._holding[r],
-                reactive=bool(c.reactive),
-            )
+            msg = m.plan_msg(c, seq=int(c.seq), job_id=self.job_id, holding=self._holding[r])
         except ProtocolError as exc:
             log.warning("plan of %s not recordable: %s", r, exc)
             return

@@ -44,7 +44,7 @@ import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field, fields
 from enum import StrEnum
-from typing import Any, ClassVar, Self
+from typing import Any, ClassVar, Protocol, Self
 
 import msgpack
 import numpy as np
@@ -52,6 +52,7 @@ from numpy.typing import NDArray
 
 from multiflex_core.errors import JobSpecError, MultiflexError, ProtocolError
 from multiflex_core.protocol.keys import is_valid_name
+from multiflex_core.subtasks import SubtaskType
 
 __all__ = [
     "MAX_FREE_NODES",
@@ -61,6 +62,7 @@ __all__ = [
     "MESSAGE_TYPES",
     "NQ",
     "WIRE_VERSION",
+    "plan_msg",
     "EventKind",
     "JobAccepted",
     "JobRejected",
@@ -69,6 +71,7 @@ __all__ = [
     "JobSubmit",
     "Message",
     "MonitorMsg",
+    "PlanCommandLike",
     "PlanMsg",
     "RobotEvent",
     "RobotStateMsg",
@@ -98,19 +101,7 @@ _INT64_MIN = -(2**63)
 
 
 # --------------------------------------------------------------------------- enums
-
-
-class SubtaskType(StrEnum):
-    """Sub-task types of the paper (DESIGN.md, "Sub-task semantics")."""
-
-    IDLE = "Idle"
-    """Hold the pose for ``duration_s``; reactive constraints on."""
-    RM = "RM"
-    """Reactive motion along a global path; reactive constraints on."""
-    NRM = "NRM"
-    """Non-reactive motion: follow the given path exactly; constraints off."""
-    NMA = "NMA"
-    """Non-motion action of the end effector for ``duration_s``; constraints off."""
+# SubtaskType is the core's (multiflex_core.subtasks): its values are the wire strings.
 
 
 class JobState(StrEnum):
@@ -567,8 +558,79 @@ class PlanMsg(Message):
 
     @staticmethod
     def default_reactive(subtask: SubtaskType) -> bool:
-        """Collision constraints on for Idle and RM, off for NRM and NMA (DESIGN.md)."""
-        return subtask in (SubtaskType.IDLE, SubtaskType.RM)
+        """Collision constraints on for Idle and RM, off for NRM and NMA (the core's
+        sub-task table, :data:`multiflex_core.subtasks.SEMANTICS`)."""
+        return SubtaskType(subtask).reactive
+
+
+class PlanCommandLike(Protocol):
+    """What :func:`plan_msg` reads of a command (the Motion Coordinator's
+    :class:`~multiflex_core.coordinator.PlanCommand`)."""
+
+    @property
+    def robot(self) -> str: ...
+    @property
+    def kind(self) -> SubtaskType: ...
+    @property
+    def path(self) -> NDArray[np.float64]: ...
+    @property
+    def reactive(self) -> bool: ...
+    @property
+    def speed_scale(self) -> float: ...
+    @property
+    def duration_s(self) -> float: ...
+    @property
+    def task_id(self) -> str: ...
+    @property
+    def subtask_index(self) -> int: ...
+    @property
+    def waiting(self) -> bool: ...
+    @property
+    def park(self) -> bool: ...
+
+
+def plan_msg(
+    cmd: PlanCommandLike, *, seq: int, job_id: str, holding: bool, nq: int | None = None
+) -> PlanMsg:
+    """The :class:`PlanMsg` that carries a Motion Coordinator command to the local planner.
+
+    The one place a ``PlanCommand`` becomes a message (the planner service publishes it,
+    the simulation's recorder records it). Every command field is carried:
+    ``subtask_index`` -1 for a retreat outside a task (``park``), ``waiting`` for a Wait
+    hold (the local planner never reports it done), ``park``; the task id is cut to
+    :data:`MAX_ID_LEN`, the speed scale clamped into (0, 1] and the duration to ≥ 0.
+
+    Args:
+        cmd: the command.
+        seq: the plan sequence number on the wire (the planner service numbers each
+            robot's plans itself, see ``services/planner``).
+        job_id: the job ('' outside a job).
+        holding: whether the robot holds a part *during* this plan (the sender's
+            bookkeeping: a grasp / release changes it once the sub-task is done).
+        nq: the robot's joint count; the path is shaped (m, nq) (None: a single row
+            (nq,) becomes (1, nq), an (m, nq) path is kept).
+
+    Raises:
+        ProtocolError: the command does not make a valid message (e.g. a non-finite
+            waypoint).
+    """
+    path = np.ascontiguousarray(cmd.path, dtype=np.float64)
+    path = path.reshape(-1, int(nq)) if nq is not None else np.atleast_2d(path)
+    return PlanMsg(
+        robot=cmd.robot,
+        seq=int(seq),
+        job_id=job_id,
+        task_id=str(cmd.task_id)[:MAX_ID_LEN],
+        subtask_index=max(-1, int(cmd.subtask_index)),
+        subtask=SubtaskType(cmd.kind),
+        path=path,
+        speed_scale=min(1.0, max(1e-6, float(cmd.speed_scale))),
+        duration_s=max(0.0, float(cmd.duration_s)),
+        holding=bool(holding),
+        reactive=bool(cmd.reactive),
+        waiting=bool(cmd.waiting),
+        park=bool(cmd.park),
+    )
 
 
 @dataclass(frozen=True, slots=True, eq=False)

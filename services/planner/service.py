@@ -32,30 +32,21 @@ latest measured states are fed to ``observe``, ``cycle(t)`` runs, every
 :class:`~multiflex_core.coordinator.PlanCommand` is published as a :class:`PlanMsg`.
 ``subtask_done`` → ``on_done``, ``fault`` / ``plan_rejected`` → ``on_fault``; each
 triggers a cycle (``controller_lost`` / ``recovered`` are left to the state check, see
-*Lost events*). ``t`` = seconds since the job started (the service's clock). After a
-``subtask_done`` the robot's configuration is taken to be the plan's last waypoint until
-its next motion is sent (the local planner reports done within its goal tolerance; a
-decimated state message may still show the robot mid-way, and resolving the next
-Cartesian sub-task from there could ask for a wrist flip).
+*Lost events*). ``t`` = seconds since the job started (the service's clock).
 
-Wire sequence numbers: the coordinator numbers commands from 1 in every job; a local
-planner ignores a plan whose ``seq`` is not above the last it accepted. The service
-therefore numbers the plans of each robot itself, above the highest number used so far
-or reported by the robot's ``plan_seq`` (after a planner restart), keeps the map wire
-seq → command seq of the running job, and drops events of plans it does not know (an
-earlier job's) as stale.
-
-``PlanMsg.holding`` is the held-part state *during* that plan; a command whose
-``holding`` is set (grasp / release) changes it once its ``subtask_done`` arrives.
-A ``subtask_done`` event may carry the action's outcome as ``detail = "outcome=<name>"``
-(else the job's ``simulated_outcome`` / first declared outcome is used).
-
-Lost events: the robots' states are checked against the plans in flight
-(:meth:`PlannerService._check_stalls`): a plan the state shows finished is completed even
-if its ``subtask_done`` was lost; a plan the local planner dropped (restart, controller
-reconnect and resync) is re-sent once from the waypoint nearest to the robot; a robot
-that stays faulted / disconnected without a fault event fails its sub-task after
-``stall_s`` — a job never hangs on a lost event.
+The job's bookkeeping between the core planner and the wire is the clock-free
+:class:`multiflex_core.job_run.JobRun` (tested in virtual time), which this service
+drives: wire sequence numbers (each robot's plans are numbered above the highest number
+used so far or reported by the robot's ``plan_seq``, so a local planner never ignores a
+new job's plan; events about plans of an earlier job are stale), the held-part state
+during each plan, the plan's last waypoint as the robot's configuration after its
+``subtask_done``, *lost events* (a plan the state shows finished is completed even if
+its ``subtask_done`` was lost; a plan the local planner dropped is re-sent from the
+waypoint nearest to the robot; a robot that stays faulted / disconnected without a fault
+event fails its sub-task after ``stall_s`` — a job never hangs on a lost event), and the
+summary's figures. A ``subtask_done`` event may carry the action's outcome as
+``detail = "outcome=<name>"`` (else the job's ``simulated_outcome`` / first declared
+outcome is used).
 
 Setpoint latency: ``setpoint_latency_ms`` = the submit query's arrival → the first
 sign that the local planner streams the job's first plan (its ``plan_accepted`` event,
@@ -88,7 +79,6 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import dataclasses
 import logging
 import math
 import os
@@ -106,6 +96,14 @@ from numpy.typing import NDArray
 
 from multiflex_core.clock import Clock, MonotonicClock
 from multiflex_core.errors import MultiflexError, ProtocolError
+from multiflex_core.job_run import (
+    JobRun,
+    JobRunConfig,
+    RobotLatest,
+    RunEvent,
+    WireSeqs,
+    wire_task_state,
+)
 from multiflex_core.protocol import keys
 from multiflex_core.protocol import messages as m
 from services.common.bridge import Bridge, Received
@@ -157,7 +155,7 @@ class PlannerServiceConfig:
         stall_s: a robot whose state shows its active plan finished or dropped, or
             shows it faulted, for this long without the matching event: the completion
             is taken from the state, the plan is re-sent, or the sub-task fails (see
-            :meth:`PlannerService._check_stalls`) [s].
+            :meth:`multiflex_core.job_run.JobRun.check_stalls`) [s].
         max_resends: how often a dropped plan is re-sent before its sub-task fails.
     """
 
@@ -192,6 +190,8 @@ def default_planner_factory(cache_dir: Path | None) -> PlannerFactory:
 
 
 # ----------------------------------------------------------------------------- helpers
+
+_LOG_LEVEL = {"info": logging.INFO, "warning": logging.WARNING, "error": logging.ERROR}
 
 
 def _lower_thread_priority(nice: int, idle: bool = False) -> None:
@@ -236,85 +236,10 @@ def _run_in_daemon_thread(fn: Callable[[], R], name: str, nice: int = 19) -> asy
     return fut
 
 
-def _finite_or_none(x: float | None, digits: int = 5) -> float | None:
-    if x is None or not math.isfinite(x):
-        return None
-    return round(float(x), digits)
-
-
 def _percentile(values: deque[float] | list[float], p: float) -> float:
     if not values:
         return 0.0
     return float(np.percentile(np.fromiter(values, dtype=float), p))
-
-
-_PLAN_FIELDS = frozenset(f.name for f in dataclasses.fields(m.PlanMsg))
-"""PlanMsg fields (``waiting`` — a Wait hold that never reports done — and ``park`` are
-sent when the schema has them)."""
-
-_TASK_STATE = {
-    "PENDING": m.TaskState.PENDING,
-    "READY": m.TaskState.READY,
-    "RUNNING": m.TaskState.RUNNING,
-    "DONE": m.TaskState.DONE,
-    "SKIPPED": m.TaskState.SKIPPED,
-    "FAILED": m.TaskState.FAILED,
-}
-
-
-@dataclass(slots=True)
-class _RobotLatest:
-    """Latest measured state of one robot (from its RobotStateMsg)."""
-
-    q: NDArray[np.float64]
-    dq: NDArray[np.float64]
-    plan_seq: int
-    status: m.RobotStatus
-    t_recv: float
-    progress: float = 0.0
-
-
-@dataclass(slots=True)
-class _Event:
-    robot: str
-    kind: m.EventKind
-    seq: int  # the coordinator's command seq (0: not a plan of this job)
-    wire: int  # the plan seq on the wire
-    detail: str
-    t_recv: float
-
-
-@dataclass(slots=True)
-class _Active:
-    """The plan a robot executes (sent, neither done nor failed yet)."""
-
-    wire: int
-    t_sent: float
-    msg: m.PlanMsg
-    resends: int = 0
-
-
-@dataclass(slots=True)
-class _MonitorAgg:
-    """Monitor figures over one job."""
-
-    min_separation: float = math.inf
-    min_clearance: float = math.inf
-    violations_base: int = 0
-    violations_last: int | None = None
-    messages: int = 0
-    separation_pair: str = ""
-    clearance_pair: str = ""
-
-    def add(self, msg: m.MonitorMsg) -> None:
-        self.messages += 1
-        if msg.min_separation_m is not None and msg.min_separation_m < self.min_separation:
-            self.min_separation = msg.min_separation_m
-            self.separation_pair = msg.separation_pair
-        if msg.min_clearance_m is not None and msg.min_clearance_m < self.min_clearance:
-            self.min_clearance = msg.min_clearance_m
-            self.clearance_pair = msg.clearance_pair
-        self.violations_last = msg.violations
 
 
 @dataclass(slots=True)
@@ -346,30 +271,14 @@ class _Job:
 
 @dataclass(slots=True)
 class _Run:
-    """The job being executed."""
+    """The job being executed: the shell's side (the job record, the core planner that
+    only the planner-core thread touches, the wake-up event) and the clock-free
+    bookkeeping (:class:`~multiflex_core.job_run.JobRun`)."""
 
     job: _Job
     cp: CellPlanner
-    t0: float
-    robots: tuple[str, ...]
-    wire_map: dict[str, dict[int, int]]
-    holding: dict[str, bool]
-    holding_after: dict[str, dict[int, bool]]
-    first_seq: dict[str, int] = field(default_factory=dict)
-    events: asyncio.Queue[_Event] = field(default_factory=asyncio.Queue)
+    state: JobRun
     wake: asyncio.Event = field(default_factory=asyncio.Event)
-    mon: _MonitorAgg = field(default_factory=_MonitorAgg)
-    qp_base: dict[str, int] = field(default_factory=dict)
-    t_plan_first: float | None = None
-    t_setpoint_first: float | None = None
-    task_robot: dict[str, str] = field(default_factory=dict)
-    robot_status: dict[str, dict[str, Any]] = field(default_factory=dict)
-    counts: dict[str, int] = field(default_factory=dict)  # waits, standoffs, deadlocks (core)
-    plans_sent: int = 0
-    sent_end: dict[str, dict[int, NDArray[np.float64]]] = field(default_factory=dict)
-    hold_q: dict[str, NDArray[np.float64]] = field(default_factory=dict)
-    active: dict[str, _Active] = field(default_factory=dict)
-    stall_since: dict[str, float] = field(default_factory=dict)
 
 
 # ----------------------------------------------------------------------------- service
@@ -436,11 +345,11 @@ class PlannerService:
         self._jobs: dict[str, _Job] = {}
         self._finished_order: deque[str] = deque()
         self._run: _Run | None = None
-        self._states: dict[str, _RobotLatest] = {}
+        self._states: dict[str, RobotLatest] = {}
         self._monitor_last: m.MonitorMsg | None = None
         self._monitor_t_recv = -math.inf
         self._qp_counters: dict[str, int] = {}
-        self._wire_seq: dict[str, int] = {r: 0 for r in self.robots}
+        self._wire = WireSeqs(self.robots)  # plan seqs on the wire, across jobs
         self._journal_q: asyncio.Queue[tuple[str, tuple[Any, ...]]] = asyncio.Queue()
         self._stop: asyncio.Event | None = None
         self._plan_pub: dict[str, Any] = {}
@@ -630,7 +539,7 @@ class PlannerService:
                     if rec.state in {s.value for s in m.JobState}
                     else m.JobState.FAILED
                 )
-                job.tasks = {k: _wire_task_state(v) for k, v in rec_states.items()}
+                job.tasks = {k: wire_task_state(v) for k, v in rec_states.items()}
                 job.progress = 1.0
                 job.reason = rec.reason
                 if rec.summary is not None:
@@ -651,7 +560,7 @@ class PlannerService:
                     else " (no task had finished)"
                 )
                 job = _Job(rec.job_id, "", now, None, tuple(states))
-                job.tasks = {k: _wire_task_state(v) for k, v in states.items()}
+                job.tasks = {k: wire_task_state(v) for k, v in states.items()}
                 await self._finish_failed_unrun(job, reason, states)
                 log.warning("job %s: %s", rec.job_id, reason)
                 continue
@@ -790,17 +699,15 @@ class PlannerService:
             except ProtocolError as exc:
                 self._bad(item, exc)
                 continue
-            if msg.robot not in self._wire_seq:
+            if msg.robot not in self._wire:
                 continue
             now = self.clock.now()
-            self._states[msg.robot] = _RobotLatest(
+            self._states[msg.robot] = RobotLatest(
                 np.array(msg.q), np.array(msg.dq), msg.plan_seq, msg.status, now, msg.progress
             )
             run = self._run
-            if run is not None and run.t_setpoint_first is None:
-                first = run.first_seq.get(msg.robot)
-                if first is not None and msg.plan_seq >= first:
-                    run.t_setpoint_first = now
+            if run is not None:
+                run.state.on_state(msg.robot, msg.plan_seq, now)
 
     async def _consume_events(self, sub: Any) -> None:
         async for item in sub:
@@ -811,31 +718,11 @@ class PlannerService:
                 continue
             self.counters["events"] += 1
             run = self._run
-            if run is None or ev.robot not in run.wire_map:
+            if run is None:
                 continue
-            now = self.clock.now()
-            seq = run.wire_map[ev.robot].get(ev.plan_seq, 0)
-            if ev.kind in (
-                m.EventKind.PLAN_ACCEPTED,
-                m.EventKind.SUBTASK_DONE,
-                m.EventKind.GOAL_REACHED,
-            ):
-                first = run.first_seq.get(ev.robot)
-                if run.t_setpoint_first is None and first is not None and ev.plan_seq >= first:
-                    run.t_setpoint_first = now
-            if ev.kind in (m.EventKind.SUBTASK_DONE, m.EventKind.PLAN_REJECTED) and seq <= 0:
-                self.counters["stale_events"] += 1
-                continue
-            if ev.kind in (m.EventKind.CONTROLLER_LOST, m.EventKind.RECOVERED):
-                # a reconnect drops the plan and resyncs: _check_stalls re-sends it once the
-                # robot is back, or fails the sub-task if it stays disconnected
-                log.warning(
-                    "robot %s: %s (plan %d): %s", ev.robot, ev.kind.value, ev.plan_seq, ev.detail
-                )
-                continue
-            if ev.kind in (m.EventKind.SUBTASK_DONE, m.EventKind.FAULT, m.EventKind.PLAN_REJECTED):
-                run.events.put_nowait(_Event(ev.robot, ev.kind, seq, ev.plan_seq, ev.detail, now))
+            if run.state.on_event(ev, self.clock.now()):
                 run.wake.set()
+            self._log_notes(run)
 
     async def _consume_monitor(self, sub: Any) -> None:
         async for item in sub:
@@ -848,7 +735,7 @@ class PlannerService:
             self._monitor_t_recv = self.clock.now()
             run = self._run
             if run is not None:
-                run.mon.add(msg)
+                run.state.on_monitor(msg)
 
     async def _consume_telemetry(self, sub: Any) -> None:
         async for item in sub:
@@ -908,14 +795,7 @@ class PlannerService:
         counters["running_jobs"] = int(self._run is not None)
         run = self._run
         if run is not None:
-            for r, st in run.robot_status.items():
-                counters[f"robot.{r}.waiting"] = int(bool(st.get("waiting")))
-                counters[f"robot.{r}.subtask"] = int(st.get("subtask", -1))
-                task = st.get("task") or ""
-                if task and len(task) < 200:
-                    counters[f"robot.{r}.task.{task}"] = int(st.get("subtask", -1))
-            for k, v in run.counts.items():
-                counters[f"job.{k}"] = int(v)
+            counters.update(run.state.telemetry_counters())
         return m.Telemetry(self.cfg.name, self.clock.now(), stats, counters)
 
     async def _lag_probe(self) -> None:
@@ -1021,21 +901,32 @@ class PlannerService:
         assert job.spec is not None
         cp = await self._core(self._make_cell_planner, job.spec)
         for r in self.robots:
-            self._wire_seq[r] = max(self._wire_seq[r], self._states[r].plan_seq)
+            self._wire.raise_to(r, self._states[r].plan_seq)
         now = self.clock.now()
-        run = _Run(
-            job=job,
-            cp=cp,
-            t0=now,
-            robots=self.robots,
-            wire_map={r: {} for r in self.robots},
-            holding={r: False for r in self.robots},
-            holding_after={r: {} for r in self.robots},
-        )
         mon = self._monitor_last
-        if mon is not None:
-            run.mon.violations_base = mon.violations
-        run.qp_base = dict(self._qp_counters)
+        lp = self.lp_cfg
+        state = JobRun(
+            job.job_id,
+            job.name,
+            self.robots,
+            now,
+            job.submitted_at,
+            self._wire,
+            self._publish_plan,
+            JobRunConfig(
+                stall_s=self.cfg.stall_s,
+                max_resends=self.cfg.max_resends,
+                moving_dq=self.cfg.moving_dq,
+                period_s=lp.period_s,
+                cycle_s=self.cycle_s,
+                required_clearance_m=lp.d_eq - lp.mu,
+            ),
+            nq={r: int(cp.models[r].nq) for r in self.robots},  # each model's joint count
+            counters=self.counters,
+            violations_base=mon.violations if mon is not None else 0,
+            qp_base=self._qp_counters,
+        )
+        run = _Run(job=job, cp=cp, state=state)
         self._run = run
         job.state = m.JobState.RUNNING
         # a journal row without a task id marks the job started (a restart then knows the
@@ -1045,9 +936,9 @@ class PlannerService:
         await self._loop(run)
 
     def _make_cell_planner(self, spec: JobSpec) -> CellPlanner:
-        """Build the CellPlanner exactly as :class:`multiflex_core.sim.Simulation` does."""
-        from multiflex_core.coordinator import CoordinatorConfig
-        from multiflex_core.planner import CellPlanner, PlannerConfig
+        """Build the CellPlanner as :class:`multiflex_core.sim.Simulation` does
+        (:meth:`~multiflex_core.planner.CellPlanner.for_cell`), grippers empty."""
+        from multiflex_core.planner import CellPlanner
 
         cell = self.cell
         assert self._planners is not None
@@ -1059,25 +950,14 @@ class PlannerService:
                 model = cell.build_robot(n)
             model.set_holding(False)  # a new job starts with empty grippers
             models[n] = model
-        coord = CoordinatorConfig(
-            inflate_m=float(cell.planner.get("inflate_m", self.lp_cfg.d_eq + 0.01)),
-            body_inflate_m=float(cell.planner.get("body_inflate_m", self.lp_cfg.d_eq)),
-        )
-        return CellPlanner(
-            spec,
-            models,
-            planners,
-            cell.grid(),
-            {n: cell.robot(n).priority for n in self.robots},
-            {n: cell.robot(n).home_q() for n in self.robots},
-            lambda s: cell.station(s).pose(),
-            PlannerConfig(cycle_s=self.cycle_s, coordinator=coord),
+        return CellPlanner.for_cell(
+            cell, spec, planners, models=models, cycle_s=self.cycle_s, d_eq=self.lp_cfg.d_eq
         )
 
     @staticmethod
     def _core_step(
         cp: CellPlanner,
-        events: list[tuple[_Event, NDArray[np.float64] | None]],
+        events: list[tuple[RunEvent, NDArray[np.float64] | None]],
         observe: list[tuple[str, NDArray[np.float64], bool]],
         t: float,
         do_cycle: bool,
@@ -1130,11 +1010,10 @@ class PlannerService:
         trigger = True
         outcome_reason = ""
         deadlock = False
-        prev_tasks: dict[str, str] = {}
         max_iter = int(self.cfg.max_job_s / min(self.cycle_s, 0.001)) + 1000  # a hard bound
         for _ in range(max_iter):
             now = self.clock.now()
-            if not trigger and run.events.empty():
+            if not trigger and not run.state.has_events:
                 run.wake.clear()
                 await self._wait_or_stop(run.wake, max(0.0, next_cycle - now))
             if self._stop.is_set():
@@ -1142,50 +1021,15 @@ class PlannerService:
                     "planner stopped while the job was running; " + RESTART_REASON.split("; ", 1)[1]
                 )
                 break
-            self._check_stalls(run)
-            events: list[tuple[_Event, NDArray[np.float64] | None]] = []
-            while not run.events.empty():
-                ev = run.events.get_nowait()
-                st = self._states.get(ev.robot)
-                q_ev = None if st is None else st.q.copy()
-                act = run.active.get(ev.robot)
-                if act is not None and (
-                    ev.kind is not m.EventKind.SUBTASK_DONE or act.wire == ev.wire
-                ):
-                    del run.active[ev.robot]
-                    run.stall_since.pop(ev.robot, None)
-                if ev.kind is m.EventKind.SUBTASK_DONE:
-                    wire = ev.wire
-                    after = run.holding_after[ev.robot].pop(wire, None)
-                    if after is not None:
-                        run.holding[ev.robot] = after
-                    ends = run.sent_end.setdefault(ev.robot, {})
-                    end = ends.pop(wire, None)
-                    for old in [k for k in ends if k < wire]:
-                        del ends[old]
-                    if end is not None:
-                        # done = at the plan's end (within the local planner's goal
-                        # tolerance); a decimated state may still show the robot mid-way
-                        q_ev = end.copy()
-                        run.hold_q[ev.robot] = end
-                else:
-                    self.counters["faults"] += 1
-                    run.hold_q.pop(ev.robot, None)
-                events.append((ev, q_ev))
+            jr = run.state
+            jr.check_stalls(self._states, self.clock.now())
+            events = jr.take_events(self._states)
+            self._log_notes(run)
             now = self.clock.now()
-            t = now - run.t0
+            t = jr.t(now)
             do_cycle = bool(events) or trigger or now >= next_cycle
             want_status = now >= next_status
-            observe = []
-            if do_cycle:
-                for r in run.robots:
-                    st = self._states.get(r)
-                    held = run.hold_q.get(r)
-                    if held is not None:
-                        observe.append((r, held.copy(), False))
-                    elif st is not None:
-                        moving = bool(np.max(np.abs(st.dq)) > self.cfg.moving_dq)
-                        observe.append((r, st.q.copy(), moving))
+            observe = jr.observations(self._states) if do_cycle else []
             cmds, status, robot_of, complete, ms = await self._core(
                 self._core_step, run.cp, events, observe, t, do_cycle, want_status
             )
@@ -1198,11 +1042,12 @@ class PlannerService:
                         next_cycle = now + self.cycle_s
                 trigger = False
             for c in cmds:
-                self._send_plan(run, c)
+                if not jr.send(c, self.clock.now()):
+                    run.wake.set()  # its sub-task fails (a fault is queued)
+            self._log_notes(run)
             if status is not None:
                 next_status = now + self.cfg.status_period_s
-                self._update_job_status(run, status, robot_of, prev_tasks, t)
-                prev_tasks = {k: v for k, v in status["tasks"].items()}
+                self._update_job_status(run, status, robot_of, t)
                 self._publish_status(job)
             if complete:
                 break
@@ -1215,185 +1060,35 @@ class PlannerService:
         else:
             deadlock = True
             outcome_reason = "planning loop bound reached"
-        await self._finish_run(run, outcome_reason, deadlock, prev_tasks)
+        await self._finish_run(run, outcome_reason, deadlock)
 
-    def _check_stalls(self, run: _Run) -> None:
-        """Events the local planner's state contradicts (a lost event, a dropped plan).
+    def _publish_plan(self, robot: str, msg: m.PlanMsg) -> None:
+        """:class:`JobRun`'s way to the wire (raises when the plan cannot be sent)."""
+        self._plan_pub[robot].put(msg.encode())
 
-        For a robot with an active plan (sent, no ``subtask_done`` / fault yet), when its
-        latest state — received at least ``stall_s`` after the plan was sent — shows
-        continuously for ``stall_s``:
-
-        * ``idle`` with that ``plan_seq`` and progress 1: the plan finished and its
-          ``subtask_done`` was lost (a congested link drops messages) → the completion is
-          taken from the state;
-        * ``idle`` with progress < 1, or an older ``plan_seq``: the local planner dropped
-          the plan (its controller reconnected and it resynced, or it restarted) → the
-          plan is re-sent under a new seq from the waypoint nearest to the robot (at most
-          ``max_resends`` times), then the sub-task fails;
-        * ``fault`` / ``disconnected`` without a fault event → the sub-task fails.
-        """
-        now = self.clock.now()
-        stall = self.cfg.stall_s
-        for r, act in list(run.active.items()):
-            st = self._states.get(r)
-            if st is None or st.t_recv < act.t_sent + stall:
-                run.stall_since.pop(r, None)
-                continue
-            verdict = ""
-            if st.status in (m.RobotStatus.FAULT, m.RobotStatus.DISCONNECTED):
-                verdict = f"robot {st.status.value} (no fault event received)"
-            elif st.status is m.RobotStatus.IDLE and st.plan_seq == act.wire:
-                verdict = "done" if st.progress >= 0.999 else "dropped"
-            elif st.status is m.RobotStatus.IDLE and st.plan_seq < act.wire:
-                verdict = "dropped"
-            if not verdict:
-                run.stall_since.pop(r, None)
-                continue
-            since = run.stall_since.setdefault(r, now)
-            if now - since < stall:
-                continue
-            run.stall_since.pop(r, None)
-            seq = run.wire_map[r].get(act.wire, 0)
-            if verdict == "done":
-                log.warning(
-                    "robot %s: plan %d finished but its subtask_done was lost: taken from the state",
-                    r,
-                    act.wire,
-                )
-                del run.active[r]
-                run.events.put_nowait(_Event(r, m.EventKind.SUBTASK_DONE, seq, act.wire, "", now))
-                continue
-            if verdict == "dropped":
-                verdict = (
-                    f"plan {act.wire} dropped by the local planner (it reports plan "
-                    f"{st.plan_seq}, idle at progress {st.progress:.2f})"
-                )
-                if act.resends < self.cfg.max_resends and self._resend(run, r, act, st.q):
-                    log.warning("robot %s: %s: re-sent as plan %d", r, verdict, run.active[r].wire)
-                    continue
-            log.warning("robot %s: %s", r, verdict)
-            del run.active[r]
-            run.events.put_nowait(_Event(r, m.EventKind.FAULT, seq, act.wire, verdict, now))
-
-    def _resend(self, run: _Run, r: str, act: _Active, q: NDArray[np.float64]) -> bool:
-        """Send the active plan again under a new seq, from the waypoint nearest to ``q``."""
-        path = np.asarray(act.msg.path)
-        k = int(np.argmin(np.max(np.abs(path - q[None, :]), axis=1)))
-        wire = self._wire_seq[r] + 1
-        try:
-            msg = dataclasses.replace(act.msg, seq=wire, path=np.ascontiguousarray(path[k:]))
-            self._plan_pub[r].put(msg.encode())
-        except Exception as exc:
-            log.error("robot %s: plan %d could not be re-sent: %s", r, act.wire, exc)
-            return False
-        self._wire_seq[r] = wire
-        run.wire_map[r][wire] = run.wire_map[r].get(act.wire, 0)
-        after = run.holding_after[r].pop(act.wire, None)
-        if after is not None:
-            run.holding_after[r][wire] = after
-        ends = run.sent_end.setdefault(r, {})
-        end = ends.pop(act.wire, None)
-        if end is not None:
-            ends[wire] = end
-        run.active[r] = _Active(wire, self.clock.now(), msg, act.resends + 1)
-        run.plans_sent += 1
-        self.counters["plans_sent"] += 1
-        self.counters["plans_resent"] += 1
-        return True
-
-    def _send_plan(self, run: _Run, c: Any) -> None:
-        r = c.robot
-        wire = self._wire_seq[r] + 1
-        self._wire_seq[r] = wire
-        run.wire_map[r][wire] = int(c.seq)
-        if c.holding is not None:
-            run.holding_after[r][wire] = bool(c.holding)
-        from multiflex_core.tasks import SubtaskType as CoreType
-
-        try:
-            msg = m.PlanMsg(
-                robot=r,
-                seq=wire,
-                job_id=run.job.job_id,
-                task_id=str(c.task_id)[: m.MAX_ID_LEN],
-                subtask_index=max(-1, int(c.subtask_index)),
-                subtask=m.SubtaskType(CoreType(int(c.kind)).label),
-                path=np.ascontiguousarray(c.path, dtype=np.float64).reshape(-1, 6),
-                speed_scale=min(1.0, max(1e-6, float(c.speed_scale))),
-                duration_s=max(0.0, float(c.duration_s)),
-                holding=run.holding[r],
-                reactive=bool(c.reactive),
-                **{k: bool(getattr(c, k)) for k in ("waiting", "park") if k in _PLAN_FIELDS},
-            )
-            self._plan_pub[r].put(msg.encode())
-        except Exception as exc:
-            log.error("robot %s: plan %d not sent: %s", r, wire, exc)
-            run.events.put_nowait(
-                _Event(
-                    r,
-                    m.EventKind.FAULT,
-                    int(c.seq),
-                    wire,
-                    f"plan not sendable: {exc}",
-                    self.clock.now(),
-                )
-            )
-            run.wake.set()
-            return
-        run.plans_sent += 1
-        self.counters["plans_sent"] += 1
-        run.sent_end.setdefault(r, {})[wire] = np.array(msg.path[-1])
-        if not c.waiting:
-            run.hold_q.pop(r, None)  # it moves again: measured states from now on
-            run.active[r] = _Active(wire, self.clock.now(), msg)
-            run.stall_since.pop(r, None)
-        if r not in run.first_seq:
-            run.first_seq[r] = wire
-        if run.t_plan_first is None:
-            run.t_plan_first = self.clock.now()
+    def _log_notes(self, run: _Run) -> None:
+        for note in run.state.drain_notes():
+            log.log(_LOG_LEVEL.get(note.level, logging.WARNING), "%s", note.text)
 
     def _update_job_status(
-        self,
-        run: _Run,
-        status: Mapping[str, Any],
-        robot_of: Mapping[str, str],
-        prev: Mapping[str, str],
-        t: float,
+        self, run: _Run, status: Mapping[str, Any], robot_of: Mapping[str, str], t: float
     ) -> None:
         job = run.job
-        robots = status.get("robots", {})
-        run.robot_status = {r: dict(v) for r, v in robots.items()}
-        run.counts = dict(status.get("counts", {}))
-        waiting_tasks = {v.get("task") for v in robots.values() if v.get("waiting")}
-        tasks: dict[str, m.TaskState] = {}
-        ended = 0
-        for tid, name in status["tasks"].items():
-            ws = _TASK_STATE.get(name, m.TaskState.PENDING)
-            if ws is m.TaskState.RUNNING and tid in waiting_tasks:
-                ws = m.TaskState.WAITING
-            tasks[tid] = ws
-            if name in ("DONE", "SKIPPED", "FAILED"):
-                ended += 1
-            if prev.get(tid) != name and not (name == "PENDING" and tid not in prev):
-                self._journal(
-                    "record_task", job.job_id, tid, name, float(t), robot_of.get(tid, ""), ""
-                )
-        run.task_robot = dict(robot_of)
-        job.tasks = tasks
-        job.progress = ended / max(1, len(tasks))
+        up = run.state.apply_status(status, robot_of, t)
+        for tid, name, t_tr, robot in up.transitions:
+            self._journal("record_task", job.job_id, tid, name, t_tr, robot, "")
+        job.tasks = up.tasks
+        job.progress = up.progress
 
-    async def _finish_run(
-        self, run: _Run, reason: str, deadlock: bool, prev_tasks: dict[str, str]
-    ) -> None:
+    async def _finish_run(self, run: _Run, reason: str, deadlock: bool) -> None:
         job = run.job
-        t_end = self.clock.now() - run.t0
+        t_end = run.state.t(self.clock.now())
         # last status snapshot + summary from the core thread
         _, status, robot_of, _, _ = await self._core(
             self._core_step, run.cp, [], [], t_end, False, True
         )
         if status is not None:
-            self._update_job_status(run, status, robot_of, prev_tasks, t_end)
+            self._update_job_status(run, status, robot_of, t_end)
         summary = await self._core(run.cp.summary, t_end)
         failures = list(run.cp.failures)
         # a fresh monitor sample after the end (bounded wait)
@@ -1402,66 +1097,16 @@ class PlannerService:
             if self._monitor_t_recv > t_done or self._monitor_last is None:
                 break
             await asyncio.sleep(0.02)
-        incomplete = not run.cp.complete
-        summary.update(self._summary_extra(run, incomplete or deadlock))
-        summary["failures"] = [
-            {k: (round(v, 4) if isinstance(v, float) else v) for k, v in f.items()}
-            for f in failures
-        ]
-        ok = (
-            not reason
-            and not incomplete
-            and summary.get("completed_tasks", 0) + summary.get("skipped_tasks", 0)
-            == summary.get("total_tasks", -1)
+        summary, ok, reason = run.state.finish(
+            summary,
+            failures,
+            complete=run.cp.complete,
+            deadlock=deadlock,
+            reason=reason,
+            qp_counters=self._qp_counters,
         )
-        if ok:
-            await self._end_job(job, summary, m.JobState.SUCCEEDED, "")
-        else:
-            if not reason:
-                failed = summary.get("failed") or []
-                reason = "; ".join(
-                    f"task '{f['task']}' failed: {f['reason']}" for f in failed[:5]
-                ) or ("the job did not complete")
-            await self._end_job(job, summary, m.JobState.FAILED, reason)
-
-    def _summary_extra(self, run: _Run, incomplete: bool) -> dict[str, Any]:
-        mon = run.mon
-        lp = self.lp_cfg
-        viol = None
-        if mon.violations_last is not None:
-            viol = max(0, mon.violations_last - mon.violations_base)
-        qp: int | None = None
-        if self._qp_counters:
-            qp = sum(max(0, v - run.qp_base.get(k, 0)) for k, v in self._qp_counters.items())
-        sub = run.job.submitted_at
-        lat = (
-            None
-            if run.t_setpoint_first is None
-            else round((run.t_setpoint_first - sub) * 1000.0, 3)
-        )
-        plat = None if run.t_plan_first is None else round((run.t_plan_first - sub) * 1000.0, 3)
-        return {
-            "job_id": run.job.job_id,
-            "job_name": run.job.name,
-            "mode": "multiflex",
-            "robots": list(run.robots),
-            "period_ms": round(lp.period_s * 1000.0, 3),
-            "planner_cycle_ms": round(self.cycle_s * 1000.0, 3),
-            "min_separation_m": _finite_or_none(mon.min_separation),
-            "min_clearance_m": _finite_or_none(mon.min_clearance),
-            "required_clearance_m": round(lp.d_eq - lp.mu, 4),
-            "clearance_violations": viol,
-            "separation_pair": mon.separation_pair,
-            "clearance_pair": mon.clearance_pair,
-            "monitor_messages": mon.messages,
-            "deadlock": bool(incomplete),
-            "incomplete": bool(incomplete),
-            "qp_failures": qp,
-            "setpoint_latency_ms": lat,
-            "plan_latency_ms": plat,
-            "queue_wait_s": round(run.t0 - sub, 4),
-            "plans_sent": run.plans_sent,
-        }
+        state = m.JobState.SUCCEEDED if ok else m.JobState.FAILED
+        await self._end_job(job, summary, state, "" if ok else reason)
 
     async def _end_job(
         self, job: _Job, summary: dict[str, Any] | None, state: m.JobState, reason: str
@@ -1489,16 +1134,6 @@ class PlannerService:
         self._remember(job)
         self._publish_status(job)
         log.info("job %s %s%s", job.job_id, state.value, f": {reason}" if reason else "")
-
-
-def _wire_task_state(name: str) -> m.TaskState:
-    ws = _TASK_STATE.get(name)
-    if ws is not None:
-        return ws
-    try:
-        return m.TaskState(name)
-    except ValueError:
-        return m.TaskState.PENDING
 
 
 def _clean(v: Any) -> Any:

@@ -223,7 +223,8 @@ class Stack:
         run = self.svc._run if self.svc is not None else None
         if run is not None:
             lines.append(
-                f"robots {run.robot_status} active {run.active} events queued {run.events.qsize()}"
+                f"robots {run.state.robot_status} active {run.state.active} "
+                f"events queued {len(run.state.events)}"
             )
             lines += run.cp.log[-20:]
         if self.svc is not None:
