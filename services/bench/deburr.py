@@ -25,8 +25,8 @@ def run_bench(
     progress: bool = True,
 ) -> dict[str, Any]:
     from multiflex_core.cell import CellInfoView, load_cell
+    from multiflex_core.job_file import load_job
     from multiflex_core.sim import SimConfig, Simulation, build_global_planners, makespan_bound
-    from multiflex_core.tasks import load_job
 
     cell = load_cell(cell_path)
     job = load_job(job_path, CellInfoView(cell))

@@ -668,7 +668,7 @@ def _random_rm_goal(ctx: CellContext, rng: np.random.Generator, allowed: list[st
 def generate_job(ctx: CellContext, spec: EpisodeSpec) -> tuple[dict[str, Any], Any, float, dict[str, Any]]:
     """(job mapping, validated JobSpec, serial estimate [s], sim settings) of a job episode."""
     from multiflex_core.errors import MultiflexError
-    from multiflex_core.tasks import parse_job
+    from multiflex_core.job_file import parse_job
 
     rng = spec.rng()
     last: Exception | None = None

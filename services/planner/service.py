@@ -486,7 +486,7 @@ class PlannerService:
         queries) and the liveness estimate all run. Nothing is published.
         """
         from multiflex_core.cell import CellInfoView
-        from multiflex_core.tasks import parse_job
+        from multiflex_core.job_file import parse_job
 
         cell = self.cell
         tasks = []
@@ -654,7 +654,7 @@ class PlannerService:
 
         def work() -> JobSpec:
             from multiflex_core.cell import CellInfoView
-            from multiflex_core.tasks import parse_job
+            from multiflex_core.job_file import parse_job
 
             if self._cell_info is None:
                 self._cell_info = CellInfoView(self.cell)

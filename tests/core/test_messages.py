@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import msgpack
@@ -496,3 +497,27 @@ def test_name_validation_never_lets_separators_through(name: str) -> None:
     if keys.is_valid_name(name):
         assert not any(c in name for c in "/*$?#@ \t\n")
         assert keys.parse_key(keys.robot_state("c", name)).name == name
+
+
+def test_plan_msg_carries_every_command_field() -> None:
+    from multiflex_core.coordinator import PlanCommand
+
+    path = np.array([np.zeros(6), np.full(6, 0.2)])
+    park = PlanCommand(
+        "r1", 9, m.SubtaskType.RM, path, True, 1.7, -1.0, "", -1, holding=None, park=True
+    )
+    msg = m.plan_msg(park, seq=42, job_id="j000001", holding=True, nq=6)
+    assert (msg.seq, msg.job_id, msg.task_id, msg.subtask_index) == (42, "j000001", "", -1)
+    assert msg.park and not msg.waiting and msg.holding and msg.reactive
+    assert msg.speed_scale == 1.0 and msg.duration_s == 0.0  # clamped into range
+    np.testing.assert_array_equal(msg.path, path)
+    hold = PlanCommand(
+        "r2", 3, m.SubtaskType.IDLE, np.zeros(6), True, 1.0, 0.5, "t" * 300, 2, waiting=True
+    )
+    msg = m.plan_msg(hold, seq=1, job_id="", holding=False)
+    assert msg.waiting and not msg.park and msg.subtask is m.SubtaskType.IDLE
+    assert msg.path.shape == (1, 6) and len(msg.task_id) == m.MAX_ID_LEN
+    assert m.PlanMsg.decode(msg.encode()).waiting
+    bad = dataclasses.replace(hold, path=np.full((2, 6), np.nan))
+    with pytest.raises(ProtocolError):
+        m.plan_msg(bad, seq=2, job_id="", holding=False)

@@ -14,7 +14,9 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from multiflex_core import tasks
 from multiflex_core.errors import DependencyCycleError, JobSpecError
+from multiflex_core.job_file import job_to_mapping, load_job, parse_job
 from multiflex_core.tasks import (
     MAX_STRING,
     MAX_TASKS,
@@ -24,9 +26,6 @@ from multiflex_core.tasks import (
     JobSpec,
     PathKind,
     SubtaskType,
-    job_to_mapping,
-    load_job,
-    parse_job,
     rpy_to_matrix,
 )
 
@@ -833,3 +832,13 @@ def test_huge_integers_are_rejected_cleanly() -> None:
         "subtasks[0].duration_s",
         "too large",
     )
+
+
+def test_job_file_functions_stay_importable_from_tasks() -> None:
+    """The parser moved to multiflex_core.job_file; the old import path is the same object."""
+    from multiflex_core import job_file
+
+    for name in ("parse_job", "load_job", "job_to_mapping"):
+        assert getattr(tasks, name) is getattr(job_file, name)
+    with pytest.raises(AttributeError):
+        _ = tasks.no_such_name  # type: ignore[attr-defined]
