@@ -101,6 +101,7 @@ __all__ = [
     "Roadmap",
     "RoadmapCacheError",
     "RoadmapConfig",
+    "clearance_kernel",
     "fixed_capsules_of",
     "merge_obstacles",
     "self_collision_pairs",
@@ -718,6 +719,11 @@ def _clearance_kernel(
             if v < best:
                 best = v
         out[s] = best
+
+
+clearance_kernel = _clearance_kernel
+"""The clearance kernel of the roadmap's checks, public for checkers that must agree with
+them exactly (the motion bench's :class:`services.bench.motion.ExactChecker`)."""
 
 
 @numba.njit(cache=True)

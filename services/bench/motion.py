@@ -77,14 +77,12 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-import numba
 import numpy as np
 from numpy.typing import NDArray
 
-from multiflex_core.geometry import (
-    all_pairs_capsule_capsule_kernel,
-    all_pairs_capsule_static_kernel,
-)
+# the roadmap's own clearance kernel (static obstacles with a margin, self-collision pairs);
+# the other robot's capsules go through it as static capsules with their own margin
+from multiflex_core.roadmap import clearance_kernel as _roadmap_clearance_kernel
 
 if TYPE_CHECKING:  # pragma: no cover
     from multiflex_core.cell import CellConfig
@@ -148,159 +146,14 @@ class _Progress:
 # --------------------------------------------------------------------------- exact collision model
 
 
-@numba.njit(cache=True)
-def _clearance_kernel(
-    caps: NDArray[np.float64],
-    sel_idx: NDArray[np.int64],
-    radii: NDArray[np.float64],
-    margin: float,
-    cap_a: NDArray[np.float64],
-    cap_b: NDArray[np.float64],
-    cap_r: NDArray[np.float64],
-    box_c: NDArray[np.float64],
-    box_R: NDArray[np.float64],
-    box_h: NDArray[np.float64],
-    pairs: NDArray[np.int64],
-    r_all: NDArray[np.float64],
-    oth: NDArray[np.float64],
-    oth_r: NDArray[np.float64],
-    oth_margin: float,
-    cap_value: float,
-    out: NDArray[np.float64],
-    d11: NDArray[np.float64],
-    pa11: NDArray[np.float64],
-    pb11: NDArray[np.float64],
-    no_n: NDArray[np.float64],
-) -> None:
-    """``out[s] = min(D_static − margin, D_self / 2, D_other − oth_margin)`` per sample ``s``.
-
-    A pair whose bounding-sphere lower bound is at least ``cap_value`` or at least the best
-    value so far keeps the bound; the others get the exact signed distance of
-    :mod:`multiflex_core.geometry`'s kernels. The result is a lower bound of the exact
-    clearance and exact wherever it is below ``cap_value`` (enough for validity and for the
-    Lipschitz certificate).
-    """
-    S = caps.shape[0]
-    ns = cap_r.shape[0]
-    nb = box_h.shape[0]
-    no = oth_r.shape[0]
-    for s in range(S):
-        best = np.inf
-        for c in range(sel_idx.size):
-            ci = sel_idx[c]
-            r = radii[c]
-            ax, ay, az = caps[s, ci, 0, 0], caps[s, ci, 0, 1], caps[s, ci, 0, 2]
-            bx, by, bz = caps[s, ci, 1, 0], caps[s, ci, 1, 1], caps[s, ci, 1, 2]
-            mx, my, mz = 0.5 * (ax + bx), 0.5 * (ay + by), 0.5 * (az + bz)
-            rho = 0.5 * math.sqrt((bx - ax) ** 2 + (by - ay) ** 2 + (bz - az) ** 2) + r
-            A1 = caps[s, ci : ci + 1]
-            ra1 = radii[c : c + 1]
-            for j in range(ns):
-                cx = 0.5 * (cap_a[j, 0] + cap_b[j, 0])
-                cy = 0.5 * (cap_a[j, 1] + cap_b[j, 1])
-                cz = 0.5 * (cap_a[j, 2] + cap_b[j, 2])
-                hl = 0.5 * math.sqrt(
-                    (cap_b[j, 0] - cap_a[j, 0]) ** 2
-                    + (cap_b[j, 1] - cap_a[j, 1]) ** 2
-                    + (cap_b[j, 2] - cap_a[j, 2]) ** 2
-                )
-                v = (
-                    math.sqrt((mx - cx) ** 2 + (my - cy) ** 2 + (mz - cz) ** 2)
-                    - rho
-                    - hl
-                    - cap_r[j]
-                    - margin
-                )
-                if v < cap_value and v < best:
-                    all_pairs_capsule_static_kernel(
-                        A1, ra1, cap_a[j : j + 1], cap_b[j : j + 1], cap_r[j : j + 1],
-                        box_c[0:0], box_R[0:0], box_h[0:0], d11, pa11, pb11, no_n,
-                    )  # fmt: skip
-                    v = d11[0, 0] - margin
-                if v < best:
-                    best = v
-            for j in range(nb):
-                px, py, pz = mx - box_c[j, 0], my - box_c[j, 1], mz - box_c[j, 2]
-                acc = 0.0
-                for k in range(3):
-                    u = px * box_R[j, 0, k] + py * box_R[j, 1, k] + pz * box_R[j, 2, k]
-                    e = abs(u) - box_h[j, k]
-                    if e > 0.0:
-                        acc += e * e
-                v = math.sqrt(acc) - rho - margin
-                if v < cap_value and v < best:
-                    all_pairs_capsule_static_kernel(
-                        A1, ra1, cap_a[0:0], cap_b[0:0], cap_r[0:0],
-                        box_c[j : j + 1], box_R[j : j + 1], box_h[j : j + 1], d11, pa11, pb11, no_n,
-                    )  # fmt: skip
-                    v = d11[0, 0] - margin
-                if v < best:
-                    best = v
-            for j in range(no):
-                ox = 0.5 * (oth[j, 0, 0] + oth[j, 1, 0])
-                oy = 0.5 * (oth[j, 0, 1] + oth[j, 1, 1])
-                oz = 0.5 * (oth[j, 0, 2] + oth[j, 1, 2])
-                hl = 0.5 * math.sqrt(
-                    (oth[j, 1, 0] - oth[j, 0, 0]) ** 2
-                    + (oth[j, 1, 1] - oth[j, 0, 1]) ** 2
-                    + (oth[j, 1, 2] - oth[j, 0, 2]) ** 2
-                )
-                v = (
-                    math.sqrt((mx - ox) ** 2 + (my - oy) ** 2 + (mz - oz) ** 2)
-                    - rho
-                    - hl
-                    - oth_r[j]
-                    - oth_margin
-                )
-                if v < cap_value and v < best:
-                    all_pairs_capsule_capsule_kernel(
-                        A1, ra1, oth[j : j + 1], oth_r[j : j + 1], d11, pa11, pb11, no_n
-                    )
-                    v = d11[0, 0] - oth_margin
-                if v < best:
-                    best = v
-        for p in range(pairs.shape[0]):
-            i = pairs[p, 0]
-            j = pairs[p, 1]
-            dx = 0.5 * (caps[s, i, 0, 0] + caps[s, i, 1, 0] - caps[s, j, 0, 0] - caps[s, j, 1, 0])
-            dy = 0.5 * (caps[s, i, 0, 1] + caps[s, i, 1, 1] - caps[s, j, 0, 1] - caps[s, j, 1, 1])
-            dz = 0.5 * (caps[s, i, 0, 2] + caps[s, i, 1, 2] - caps[s, j, 0, 2] - caps[s, j, 1, 2])
-            li = math.sqrt(
-                (caps[s, i, 1, 0] - caps[s, i, 0, 0]) ** 2
-                + (caps[s, i, 1, 1] - caps[s, i, 0, 1]) ** 2
-                + (caps[s, i, 1, 2] - caps[s, i, 0, 2]) ** 2
-            )
-            lj = math.sqrt(
-                (caps[s, j, 1, 0] - caps[s, j, 0, 0]) ** 2
-                + (caps[s, j, 1, 1] - caps[s, j, 0, 1]) ** 2
-                + (caps[s, j, 1, 2] - caps[s, j, 0, 2]) ** 2
-            )
-            v = 0.5 * (
-                math.sqrt(dx * dx + dy * dy + dz * dz) - 0.5 * li - 0.5 * lj - r_all[i] - r_all[j]
-            )
-            if v < cap_value and v < best:
-                all_pairs_capsule_capsule_kernel(
-                    caps[s, i : i + 1],
-                    r_all[i : i + 1],
-                    caps[s, j : j + 1],
-                    r_all[j : j + 1],
-                    d11,
-                    pa11,
-                    pb11,
-                    no_n,
-                )
-                v = 0.5 * d11[0, 0]
-            if v < best:
-                best = v
-        out[s] = best
-
-
 class ExactChecker:
     r"""Validity of one robot's configurations and straight joint segments, exact distances.
 
     Clearance of a configuration: :math:`C = \min(D_{static} - m,\ D_{self}/2,\ D_{other} - m_o)`
     over the robot's active moving capsules (static obstacles with margin ``m``, the
-    self-collision pairs, the other robot's capsules with margin ``m_o``). Valid: within the
+    self-collision pairs, the other robot's capsules with margin ``m_o``), computed by the
+    roadmap's clearance kernel (:mod:`multiflex_core.roadmap`): once for the statics and the
+    self pairs, once for the other robot's capsules as static capsules at margin ``m_o``. Valid: within the
     joint limits and :math:`C > 0`. :math:`C` is 1-Lipschitz in the point displacement, so a
     segment sampled at most ``step`` of point displacement apart is certified like the
     roadmap's edges (:math:`C(t) \ge (C_i + C_{i+1} - \delta_i)/2`, failing intervals bisected
@@ -346,6 +199,12 @@ class ExactChecker:
         self.other = np.zeros((0, 2, 3))
         self.other_r = np.zeros(0)
         self.other_margin = 0.0
+        self._other_a = np.zeros((0, 3))
+        self._other_b = np.zeros((0, 3))
+        self._no_box_c = np.zeros((0, 3))
+        self._no_box_R = np.zeros((0, 3, 3))
+        self._no_box_h = np.zeros((0, 3))
+        self._no_pairs = np.zeros((0, 2), dtype=np.int64)
         self._d11 = np.empty((1, 1))
         self._pa11 = np.empty((1, 1, 3))
         self._pb11 = np.empty((1, 1, 3))
@@ -360,19 +219,31 @@ class ExactChecker:
         self.other = np.ascontiguousarray(caps, dtype=np.float64).reshape(-1, 2, 3)
         self.other_r = np.ascontiguousarray(radii, dtype=np.float64).reshape(-1)
         self.other_margin = float(margin)
+        self._other_a = np.ascontiguousarray(self.other[:, 0])
+        self._other_b = np.ascontiguousarray(self.other[:, 1])
 
     def clearance_of_caps(
         self, caps: NDArray[np.float64], exact: bool = False
     ) -> NDArray[np.float64]:
         """(S,) clearance of capsule sets (S, n_capsules, 2, 3); a lower bound above ``step``."""
         o = self.obstacles
+        caps = np.ascontiguousarray(caps)
+        cap = np.inf if exact else self.step
         out = np.empty(caps.shape[0])
-        _clearance_kernel(
-            np.ascontiguousarray(caps), self.sel_idx, self.radii, self.margin,
+        _roadmap_clearance_kernel(
+            caps, self.sel_idx, self.radii, self.margin,
             o.capsule_a, o.capsule_b, o.capsule_r, o.box_center, o.box_rot, o.box_half,
-            self.pairs, self.r_all, self.other, self.other_r, self.other_margin,
-            np.inf if exact else self.step, out, self._d11, self._pa11, self._pb11, self._no_n,
+            self.pairs, self.r_all, cap, out, self._d11, self._pa11, self._pb11, self._no_n,
         )  # fmt: skip
+        if self.other_r.size:
+            oth = np.empty(caps.shape[0])
+            _roadmap_clearance_kernel(
+                caps, self.sel_idx, self.radii, self.other_margin,
+                self._other_a, self._other_b, self.other_r,
+                self._no_box_c, self._no_box_R, self._no_box_h,
+                self._no_pairs, self.r_all, cap, oth, self._d11, self._pa11, self._pb11, self._no_n,
+            )  # fmt: skip
+            np.minimum(out, oth, out=out)
         return out
 
     def clearance(self, Q: NDArray[np.float64], exact: bool = False) -> NDArray[np.float64]:
@@ -880,10 +751,9 @@ def _bench_cycle(cell: CellConfig, cycles: int, progress: _Progress) -> dict[str
 def _roadmap(
     cell: CellConfig, models: list[RobotModel], vertices: int, cache_dir: Path, progress: _Progress
 ) -> tuple[Any, float, bool]:
-    from multiflex_core.global_planner import planners_for_cell
-    from multiflex_core.roadmap import RoadmapConfig
+    from multiflex_core.global_planner import planners_for_cell, roadmap_config_for
 
-    base = RoadmapConfig.from_mapping(dict(cell.roadmap), where=f"{cell.name}: [roadmap]")
+    base = roadmap_config_for(cell)  # the cell's roadmap, as the planner builds it
     t0 = time.perf_counter()
 
     def prog(name: str, done: int, total: int) -> None:

@@ -35,7 +35,7 @@ triggers a cycle (``controller_lost`` / ``recovered`` are left to the state chec
 *Lost events*). ``t`` = seconds since the job started (the service's clock).
 
 The job's bookkeeping between the core planner and the wire is the clock-free
-:class:`multiflex_core.job_run.JobRun` (tested in virtual time), which this service
+:class:`multiflex_core.protocol.job_run.JobRun` (tested in virtual time), which this service
 drives: wire sequence numbers (each robot's plans are numbered above the highest number
 used so far or reported by the robot's ``plan_seq``, so a local planner never ignores a
 new job's plan; events about plans of an earlier job are stale), the held-part state
@@ -96,7 +96,9 @@ from numpy.typing import NDArray
 
 from multiflex_core.clock import Clock, MonotonicClock
 from multiflex_core.errors import MultiflexError, ProtocolError
-from multiflex_core.job_run import (
+from multiflex_core.protocol import keys
+from multiflex_core.protocol import messages as m
+from multiflex_core.protocol.job_run import (
     JobRun,
     JobRunConfig,
     RobotLatest,
@@ -104,8 +106,6 @@ from multiflex_core.job_run import (
     WireSeqs,
     wire_task_state,
 )
-from multiflex_core.protocol import keys
-from multiflex_core.protocol import messages as m
 from services.common.bridge import Bridge, Received
 from services.journal import AsyncJobJournal, JournalError
 
@@ -155,7 +155,7 @@ class PlannerServiceConfig:
         stall_s: a robot whose state shows its active plan finished or dropped, or
             shows it faulted, for this long without the matching event: the completion
             is taken from the state, the plan is re-sent, or the sub-task fails (see
-            :meth:`multiflex_core.job_run.JobRun.check_stalls`) [s].
+            :meth:`multiflex_core.protocol.job_run.JobRun.check_stalls`) [s].
         max_resends: how often a dropped plan is re-sent before its sub-task fails.
     """
 
@@ -273,7 +273,7 @@ class _Job:
 class _Run:
     """The job being executed: the shell's side (the job record, the core planner that
     only the planner-core thread touches, the wake-up event) and the clock-free
-    bookkeeping (:class:`~multiflex_core.job_run.JobRun`)."""
+    bookkeeping (:class:`~multiflex_core.protocol.job_run.JobRun`)."""
 
     job: _Job
     cp: CellPlanner

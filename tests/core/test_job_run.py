@@ -1,4 +1,4 @@
-"""The planner side's job bookkeeping (multiflex_core.job_run), in virtual time, no Zenoh.
+"""The planner side's job bookkeeping (multiflex_core.protocol.job_run), in virtual time, no Zenoh.
 
 Plans "go out" into a list; robot states and events are built by hand at chosen times.
 Checked: wire sequence numbers continue above what a robot reports and across jobs, and
@@ -16,8 +16,8 @@ import numpy as np
 import pytest
 
 from multiflex_core.coordinator import PlanCommand
-from multiflex_core.job_run import JobRun, JobRunConfig, RobotLatest, WireSeqs
 from multiflex_core.protocol import messages as m
+from multiflex_core.protocol.job_run import JobRun, JobRunConfig, RobotLatest, WireSeqs
 from multiflex_core.subtasks import SubtaskType
 
 HOME = np.zeros(6)

@@ -1,10 +1,14 @@
-"""The planner side's bookkeeping of one running job — clock-free, transport-free.
+"""The planner's side of one running job on the wire — clock-free, transport-free.
 
 :class:`JobRun` is what the planner service (``services/planner``) drives between the
-:class:`~multiflex_core.planner.CellPlanner` and the wire; it holds no clock, no socket and
-no thread: every call is handed the time ``now`` [s, the caller's monotonic clock] and the
-robots' latest measured states, and plans leave through an injected ``publish(robot,
-msg)``. Tests drive it in virtual time (``tests/core/test_job_run.py``).
+:class:`~multiflex_core.planner.CellPlanner` and the wire: the plan / event exchange with
+the robots' local planners (sequence numbers, completions, retransmission of lost or
+dropped plans) and the job's figures from the wire (cell monitor, latencies). It holds no
+clock, no socket and no thread: every call is handed the time ``now`` [s, the caller's
+monotonic clock] and the robots' latest measured states, and plans leave through an
+injected ``publish(robot, msg)``. Tests drive it in virtual time
+(``tests/core/test_job_run.py``). It lives on the protocol floor because it works on the
+wire's messages (:mod:`.messages`); the core planner it serves knows nothing of them.
 
 Wire sequence numbers
 ---------------------
@@ -51,7 +55,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from .protocol import messages as m
+from multiflex_core.protocol import messages as m
 
 __all__ = [
     "TASK_STATE",
