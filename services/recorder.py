@@ -615,7 +615,9 @@ class SimRecorder:
         self._min_clr = math.inf
         self._reactive = _Intervals()
         self._reserved = _Intervals()
-        self._res_obj: dict[str, int] = {}
+        # the reservation array last seen, kept alive: compared by identity (an id() of a
+        # freed array can be reused by the next one, which then went unnoticed)
+        self._res_obj: dict[str, Any] = {}
         self._t = 0.0
         self._next_state = 0.0
         self._next_tel = 0.0
@@ -652,10 +654,10 @@ class SimRecorder:
             if res is None:
                 self._reserved.set(r, False, t)
                 self._res_obj.pop(r, None)
-            elif self._res_obj.get(r) != id(res):
+            elif self._res_obj.get(r) is not res:
                 self._reserved.set(r, False, t)
                 self._reserved.set(r, True, t, [float(np.count_nonzero(res))])
-                self._res_obj[r] = id(res)
+                self._res_obj[r] = res
         if self.rec is not None:
             for c in cmds:
                 self._write_plan(c, t)
