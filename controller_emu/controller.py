@@ -186,7 +186,8 @@ class ControllerLogic:
     Args:
         cfg: controller settings.
         params: plant limits and servo dynamics.
-        q_home: initial joint position [rad] (6,), inside the joint limits.
+        q_home: initial joint position [rad] (nq,), inside the joint limits (nq: the
+            plant's joint count; setpoints of another count are malformed).
         injection: receive-side fault injection (None: none).
     """
 
@@ -199,10 +200,12 @@ class ControllerLogic:
     ) -> None:
         self.cfg = cfg
         self.params = params
+        nq = int(params.q_min.shape[0])
+        self.nq = nq
         q0 = np.array(q_home, dtype=np.float64).reshape(-1)
-        if q0.shape != (6,) or not np.all(np.isfinite(q0)):
+        if q0.shape != (nq,) or not np.all(np.isfinite(q0)):
             raise ConfigError(
-                "ControllerLogic.q_home", f"expected 6 finite joint values, got {q_home!r}"
+                "ControllerLogic.q_home", f"expected {nq} finite joint values, got {q_home!r}"
             )
         if not params.within_limits(q0, tol=1e-9):
             raise ConfigError(
@@ -236,10 +239,10 @@ class ControllerLogic:
         self._ref_seq = 0
         self._ref_n = 1
         self._q_ref = q0.copy()
-        self._v_ref = np.zeros(6)
-        self._q_sp = np.zeros(6)
-        self._v_sp = np.zeros(6)
-        self._a_sp = np.zeros(6)
+        self._v_ref = np.zeros(nq)
+        self._q_sp = np.zeros(nq)
+        self._v_sp = np.zeros(nq)
+        self._a_sp = np.zeros(nq)
         self._vel_lim = params.dq_max * (1.0 + cfg.limit_tol)
         self._acc_lim = params.ddq_max * (1.0 + cfg.limit_tol)
         self._q_lo = params.q_min - cfg.joint_tol
@@ -308,7 +311,7 @@ class ControllerLogic:
             c.foreign += 1
             return []
         try:
-            msg = dg.decode(data)
+            msg = dg.decode(data, self.nq)  # a setpoint of another joint count is malformed
         except ProtocolError:
             c.malformed += 1
             return []

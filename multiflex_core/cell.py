@@ -55,6 +55,7 @@ from numpy.typing import NDArray
 
 from .errors import ConfigError
 from .geometry import rpy_to_matrix
+from .robot_description import read_description
 
 if TYPE_CHECKING:  # pragma: no cover
     from .geometry import StaticObstacles
@@ -138,7 +139,7 @@ class RobotSpec:
         return pose_from_xyz_rpy(self.base_xyz, np.radians(self.base_rpy_deg))
 
     def home_q(self) -> NDArray[np.float64]:
-        """Home configuration [rad], shape (6,)."""
+        """Home configuration [rad], shape (nq,)."""
         return np.radians(np.asarray(self.home_deg, dtype=float))
 
 
@@ -337,6 +338,7 @@ def parse_cell(data: Mapping[str, Any], base_dir: Path | None = None, source: st
             desc = (base_dir / desc).resolve()
         if not desc.is_file():
             raise ConfigError(f"{w}.description", f"robot description file {desc} does not exist")
+        nq = read_description(desc).nq  # the light reader: the home has one value per joint
         port = r.get("udp_port", 0)
         if isinstance(port, bool) or not isinstance(port, int) or not 0 <= port <= 65535:
             raise ConfigError(f"{w}.udp_port", f"expected a port number 0..65535, got {port!r}")
@@ -352,7 +354,7 @@ def parse_cell(data: Mapping[str, Any], base_dir: Path | None = None, source: st
                 description=desc,
                 base_xyz=_vec(f"{w}.base_xyz", r.get("base_xyz", [0, 0, 0]), 3),  # type: ignore[arg-type]
                 base_rpy_deg=_vec(f"{w}.base_rpy_deg", r.get("base_rpy_deg", [0, 0, 0]), 3),  # type: ignore[arg-type]
-                home_deg=_vec(f"{w}.home_deg", r.get("home_deg", [0, 0, 0, 0, 0, 0]), 6),
+                home_deg=_vec(f"{w}.home_deg", r.get("home_deg", [0] * nq), nq),
                 udp_port=port,
                 priority=prio,
             )

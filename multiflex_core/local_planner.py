@@ -311,15 +311,20 @@ class ActivePlan:
 
 @dataclass(slots=True)
 class LocalPlannerInput:
-    """Per-period input (reused). ``q``/``dq``: measured state (R, 6), used on resync."""
+    """Per-period input (reused). ``q``/``dq``: measured state (R, nq_max), used on resync.
+
+    Row ``i`` holds robot ``i``'s joints in its first ``nq_i`` columns (the rest is unused
+    padding when the cell mixes arms of different joint counts).
+    """
 
     t: float
     q: NDArray[np.float64]
     dq: NDArray[np.float64]
 
     @classmethod
-    def zeros(cls, n_robots: int) -> LocalPlannerInput:
-        return cls(0.0, np.zeros((n_robots, 6)), np.zeros((n_robots, 6)))
+    def zeros(cls, n_robots: int, nq_max: int = 6) -> LocalPlannerInput:
+        """Zeroed input; ``nq_max``: :attr:`LocalPlanner.nq_max` (6 for six-axis cells)."""
+        return cls(0.0, np.zeros((n_robots, nq_max)), np.zeros((n_robots, nq_max)))
 
 
 @dataclass(slots=True)
@@ -327,7 +332,7 @@ class LocalPlannerOutput:
     """Per-period output (reused).
 
     Attributes:
-        q_cmd, dq_cmd: commanded state (R, 6).
+        q_cmd, dq_cmd: commanded state (R, nq_max); robot i in its first nq_i columns.
         qp_status: per robot :class:`QPStatus` value.
         phase: per robot :class:`RobotPhase` value.
         done_seq: per robot, the seq of a plan that finished this period (0: none).
@@ -353,10 +358,11 @@ class LocalPlannerOutput:
     no_progress_s: NDArray[np.float64] = field(default_factory=lambda: np.zeros(0))
 
     @classmethod
-    def zeros(cls, n_robots: int) -> LocalPlannerOutput:
+    def zeros(cls, n_robots: int, nq_max: int = 6) -> LocalPlannerOutput:
+        """Zeroed output; ``nq_max``: :attr:`LocalPlanner.nq_max` (6 for six-axis cells)."""
         return cls(
-            np.zeros((n_robots, 6)),
-            np.zeros((n_robots, 6)),
+            np.zeros((n_robots, nq_max)),
+            np.zeros((n_robots, nq_max)),
             np.zeros(n_robots, dtype=np.int64),
             np.zeros(n_robots, dtype=np.int64),
             np.zeros(n_robots, dtype=np.int64),
@@ -477,7 +483,7 @@ def _relax_rows(
     response at any period T — never for less than joint-wise braking and never for
     more than ``x_r`` gives. ``x_r`` satisfies every row at once and lies in the box, so
     the QP is always feasible. Rows that ``x_b`` satisfies are unchanged; with
-    ``λ = 0`` this is the old braking relaxation. ``work``: (5, 6) scratch (no
+    ``λ = 0`` this is the old braking relaxation. ``work``: (5, nq) scratch (no
     allocation). Returns the number of rows relaxed.
 
     ``x_b`` is joint-wise full braking or, when it violates the rows less, the
@@ -485,6 +491,7 @@ def _relax_rows(
     joint-line stop barrier is built on, when that violates the static rows (``src < 0``)
     less and the robot–robot rows no more (``work`` row 4).
     """
+    nj = dq.shape[0]
     xb = work[0]
     xr = work[1]
     lo = work[2]
@@ -492,7 +499,7 @@ def _relax_rows(
     xp = work[4]
     t_s = _stop_time(dq, ddq_max)  # proportional stop: every joint braked in proportion
     keep = 1.0 - T / t_s if t_s > T else 0.0
-    for j in range(6):
+    for j in range(nj):
         a = ddq_max[j] * T
         v = dq[j]
         # the QP's box, with its braking-distance bound (the one definition: local_qp)
@@ -515,7 +522,7 @@ def _relax_rows(
     for k in range(n):
         gb = 0.0
         gp = 0.0
-        for j in range(6):
+        for j in range(nj):
             gb += G[k, j] * xb[j]
             gp += G[k, j] * xp[j]
         eb = gb + margin - h[k]
@@ -531,25 +538,25 @@ def _relax_rows(
             if ep > 0.0:
                 vp_rr += ep
     if vp < vb and vp_rr <= vb_rr:
-        for j in range(6):
+        for j in range(nj):
             xb[j] = xp[j]
     n_viol = 0
     for k in range(n):
         g = 0.0
         nrm2 = 0.0
-        for j in range(6):
+        for j in range(nj):
             g += G[k, j] * xb[j]
             nrm2 += G[k, j] * G[k, j]
         viol = g + margin - h[k]
         if viol > 0.0 and nrm2 > 1e-18:
             n_viol += 1
             w = viol / math.sqrt(nrm2)
-            for j in range(6):
+            for j in range(nj):
                 xr[j] += w * G[k, j]
     if n_viol == 0:
         return 0
     # x_e - x_b into xr (the direction of the relaxation point from x_b)
-    for j in range(6):
+    for j in range(nj):
         c = xr[j]
         if c > 0.0:
             xr[j] = lo[j] - xb[j]
@@ -561,7 +568,7 @@ def _relax_rows(
     for k in range(n):
         g = 0.0
         gd = 0.0
-        for j in range(6):
+        for j in range(nj):
             g += G[k, j] * xb[j]
             gd += G[k, j] * xr[j]
         room = h[k] - g
@@ -571,7 +578,7 @@ def _relax_rows(
                 lam = lk
     if lam < 0.0:
         lam = 0.0
-    for j in range(6):
+    for j in range(nj):
         x = xb[j] + lam * xr[j]
         xr[j] = lo[j] if x < lo[j] else (hi[j] if x > hi[j] else x)
     relaxed = 0
@@ -579,7 +586,7 @@ def _relax_rows(
         g = 0.0
         gb = 0.0
         gv = 0.0
-        for j in range(6):
+        for j in range(nj):
             g += G[k, j] * xr[j]
             gb += G[k, j] * xb[j]
             gv += G[k, j] * dq[j]
@@ -619,12 +626,13 @@ def _closing_speed(
     ``v_b = sqrt(2·a_brake·(d − d_eq))``; the result is ``min(1, v_b / c)`` over closing
     pairs (1 when nothing closes in too fast).
     """
+    nj = dq.shape[0]
     s = 1.0
     for k in range(n):
         if buf_src[k] < 0:
             continue
         c = 0.0
-        for j in range(6):
+        for j in range(nj):
             c += G[k, j] * dq[j]
         c += buf_n[k, 0] * v_r[k, 0] + buf_n[k, 1] * v_r[k, 1] + buf_n[k, 2] * v_r[k, 2]
         if c <= 1e-6:
@@ -824,6 +832,7 @@ def _assemble_barrier_rows(
     two capsules close on a fixture together); the log barrier's reach is that stop's,
     ``c_k·(1 − T/t_stop)``.
     """
+    nj = dq.shape[0]
     max_log = 3.0  # bounds the demanded separation speed when deep inside d_eq
     m = 0
     for k in range(n):
@@ -832,7 +841,7 @@ def _assemble_barrier_rows(
         dz = -buf_n[k, 2]
         gq = 0.0
         ga = 0.0
-        for j in range(6):
+        for j in range(nj):
             g = dx * J[k, 0, j] + dy * J[k, 1, j] + dz * J[k, 2, j]
             G[m, j] = g
             gq += g * dq[j]
@@ -909,16 +918,17 @@ def _scatter_vr_a(
     the other robot's own braking deceleration along d̂:
     ``a_other[k] = min(a_fix, a_scale·Σ_i |n_kᵀ J_j(p_k)_i|·q̈_max,i)`` (a_scale = β when
     robot j reacts, 0 when its rows are off)."""
+    nj = dq_j.shape[0]  # robot j's joints (Jo may be wider)
     m = 0
     for k in range(n):
         if buf_src[k] == j:
             for c in range(3):
                 acc = 0.0
-                for i in range(6):
+                for i in range(nj):
                     acc += Jo[m, c, i] * dq_j[i]
                 v_r[k, c] = acc
             ga = 0.0
-            for i in range(6):
+            for i in range(nj):
                 g = (
                     buf_n[k, 0] * Jo[m, 0, i]
                     + buf_n[k, 1] * Jo[m, 1, i]
@@ -949,9 +959,10 @@ def _rows_binding(
     n: int, G: NDArray[np.float64], h: NDArray[np.float64], v: NDArray[np.float64]
 ) -> int:
     """1 when some row ``G_k v ≤ h_k`` is active (within 1e-6 m/s) at the command, else 0."""
+    nj = v.shape[0]
     for k in range(n):
         g = 0.0
-        for j in range(6):
+        for j in range(nj):
             g += G[k, j] * v[j]
         if g >= h[k] - 1e-6:
             return 1
@@ -1030,7 +1041,7 @@ class _RobotBuffers:
     slow_closing: int = 0  # periods the reference was slowed by speed and separation
     extra: dict[str, float] = field(default_factory=dict)
     # _relax_rows scratch (allocated once, with the buffers)
-    relax_work: NDArray[np.float64] = field(default_factory=lambda: np.zeros((5, 6)))
+    relax_work: NDArray[np.float64] = field(default_factory=lambda: np.zeros((0, 0)))
 
 
 class LocalPlanner:
@@ -1071,8 +1082,16 @@ class LocalPlanner:
         )  # fmt: skip
         self.n = len(robots)
         self.T = cfg.period_s
-        self.q = np.zeros((self.n, 6))  # commanded state q[k]
-        self.dq = np.zeros((self.n, 6))
+        self.nq = tuple(int(r.nq) for r in robots)
+        """Joints of each robot."""
+        self.nq_max = max(self.nq, default=0)
+        """Width of the (R, nq_max) arrays (inputs, outputs, history)."""
+        # commanded state q[k]: (R, nq_max) storage; q[i] / dq[i] are robot i's (nq_i,) views
+        self._q2 = np.zeros((self.n, self.nq_max))
+        self._dq2 = np.zeros((self.n, self.nq_max))
+        # (modify them in place: ``lp.q[i] += ...``, ``lp.q[i][:] = ...``; never rebind them)
+        self.q = [self._q2[i, : self.nq[i]] for i in range(self.n)]
+        self.dq = [self._dq2[i, : self.nq[i]] for i in range(self.n)]
         n_static = int(statics.capsule_r.shape[0] + statics.box_half.shape[0])
         self._n_static = n_static
         self._static_active = np.ones(max(n_static, 1), dtype=bool)
@@ -1080,10 +1099,11 @@ class LocalPlanner:
         self._buf: list[_RobotBuffers] = []
         for r in robots:
             nc = r.n_capsules
+            nq = int(r.nq)
             self._buf.append(
                 _RobotBuffers(
                     qp=LocalQP(cfg.qp_config(), r.q_min, r.q_max, r.dq_max, r.ddq_max),
-                    G=np.zeros((cap, 6)),
+                    G=np.zeros((cap, nq)),
                     h=np.zeros(cap),
                     buf_d=np.zeros(cap),
                     buf_pa=np.zeros((cap, 3)),
@@ -1093,12 +1113,12 @@ class LocalPlanner:
                     buf_cap=np.zeros(cap, dtype=np.int64),
                     buf_ocap=np.zeros(cap, dtype=np.int64),
                     buf_src=np.zeros(cap, dtype=np.int64),
-                    J=np.zeros((cap, 3, 6)),
-                    Jo=np.zeros((cap, 3, 6)),
+                    J=np.zeros((cap, 3, nq)),
+                    Jo=np.zeros((cap, 3, nq)),
                     v_r=np.zeros((cap, 3)),
-                    q_d=np.zeros(6),
-                    dq_d=np.zeros(6),
-                    dq_next=np.zeros(6),
+                    q_d=np.zeros(nq),
+                    dq_d=np.zeros(nq),
+                    dq_next=np.zeros(nq),
                     D_static=np.zeros((nc, max(n_static, 1))),
                     PA_static=np.zeros((nc, max(n_static, 1), 3)),
                     PB_static=np.zeros((nc, max(n_static, 1), 3)),
@@ -1109,6 +1129,7 @@ class LocalPlanner:
                     D_static_prev=np.full((nc, max(n_static, 1)), np.inf),
                     D_static_prev2=np.full((nc, max(n_static, 1)), np.inf),
                     drift=np.zeros((cap, 3)),
+                    relax_work=np.zeros((5, nq)),
                 )
             )
         # robot-robot pair buffers, one per ordered pair (i, j), i != j
@@ -1128,7 +1149,7 @@ class LocalPlanner:
         self._caps = [np.zeros((r.n_capsules, 2, 3)) for r in robots]
         self._g_idx = np.zeros(cap, dtype=np.int64)
         self._g_pts = np.zeros((cap, 3))
-        self._g_J = np.zeros((cap, 3, 6))
+        self._g_J = np.zeros((cap, 3, self.nq_max))  # any other robot's point Jacobians
         from .monitor import structural_static_pairs
 
         rng = np.random.default_rng(0)
@@ -1144,9 +1165,9 @@ class LocalPlanner:
         self.synced = np.zeros(self.n, dtype=bool)
         # following-error guard: the last commands, and the measured state's distance to them
         hist = max(1, int(cfg.follow_history))
-        self._cmd_hist = np.zeros((self.n, hist, 6))
+        self._cmd_hist = np.zeros((self.n, hist, self.nq_max))
         self._hist_k = 0
-        self._dev_work = np.zeros((self.n, hist, 6))
+        self._dev_work = np.zeros((self.n, hist, self.nq_max))
         self._dev_max = np.zeros((self.n, hist))
         self.follow_dev = np.zeros(self.n)
         """Per robot, the measured state's distance to its nearest recent command [rad]."""
@@ -1166,15 +1187,16 @@ class LocalPlanner:
         The velocity is clipped to the robot's limits; the active plan is dropped (hold).
         """
         r = self.robots[i]
-        self.q[i] = q
-        self.dq[i] = 0.0 if dq is None else np.clip(dq, -r.dq_max, r.dq_max)
+        nq = self.nq[i]
+        self.q[i][:] = np.asarray(q)[:nq]  # (a row of an (R, nq_max) input is fine)
+        self.dq[i][:] = 0.0 if dq is None else np.clip(np.asarray(dq)[:nq], -r.dq_max, r.dq_max)
         b = self._buf[i]
         b.plan = None
         b.phase = int(RobotPhase.HOLD)
         b.prev_ok_static = False
         b.prev2_ok_static = False
         b.prev_ok_rr = False
-        self._cmd_hist[i] = self.q[i]
+        self._cmd_hist[i] = self._q2[i]
         self.synced[i] = True
 
     def set_plan(
@@ -1195,7 +1217,14 @@ class LocalPlanner:
         This allocates (it builds the trajectory): call it when a plan arrives, not every period.
         """
         r = self.robots[i]
-        path = np.asarray(path, dtype=float).reshape(-1, 6)
+        path = np.asarray(path, dtype=float)
+        if path.ndim == 1:
+            path = path.reshape(1, -1)
+        if path.ndim != 2 or path.shape[1] != self.nq[i] or path.shape[0] < 1:
+            raise ValueError(
+                f"robot {self.names[i]!r} has {self.nq[i]} joints; a path of shape "
+                f"{path.shape} is not (m, {self.nq[i]})"
+            )
         wps = np.vstack([self.q[i][None, :], path[1:] if path.shape[0] > 1 else path])
         cfg = self.cfg
         dq_lim = r.dq_max * cfg.traj_speed_scale
@@ -1258,7 +1287,7 @@ class LocalPlanner:
                 r.update(self.q[i])
                 self._caps[i][:] = r.capsules_cached()
             # following error: measured joints vs the nearest of the last commands (no allocation)
-            np.subtract(self._cmd_hist, inp.q[:, None, :], out=self._dev_work)
+            np.subtract(self._cmd_hist, inp.q[:, None, :], out=self._dev_work)  # padding: 0 - 0
             np.abs(self._dev_work, out=self._dev_work)
             np.max(self._dev_work, axis=2, out=self._dev_max)
             np.min(self._dev_max, axis=1, out=self.follow_dev)
@@ -1271,7 +1300,7 @@ class LocalPlanner:
                 elif st > 0 and status == StepStatus.OK:
                     status = StepStatus.QP_FALLBACK
             k = self._hist_k = (self._hist_k + 1) % self._cmd_hist.shape[1]
-            self._cmd_hist[:, k, :] = self.q
+            self._cmd_hist[:, k, :] = self._q2
         except Exception:  # the one boundary: decelerate everything
             self.faults += 1
             status = StepStatus.FAULT
@@ -1283,11 +1312,11 @@ class LocalPlanner:
         r = self.robots[i]
         step = r.ddq_max * self.T
         dq_next = self.dq[i] - np.clip(self.dq[i], -step, step)
-        self.q[i] += dq_next * self.T
+        self.q[i][:] += dq_next * self.T
         np.clip(self.q[i], r.q_min, r.q_max, out=self.q[i])
-        self.dq[i] = dq_next
-        out.q_cmd[i] = self.q[i]
-        out.dq_cmd[i] = self.dq[i]
+        self.dq[i][:] = dq_next
+        out.q_cmd[i] = self._q2[i]
+        out.dq_cmd[i] = self._dq2[i]
         out.phase[i] = int(RobotPhase.FAULT)
         out.qp_status[i] = int(QPStatus.FALLBACK_SOLVER)
         out.done_seq[i] = 0
@@ -1373,8 +1402,8 @@ class LocalPlanner:
         out.rows_active[i] = _rows_binding(n_rows, b.G, b.h, b.dq_next) if n_rows else 0
         q += b.dq_next * self.T
         dq[:] = b.dq_next
-        out.q_cmd[i] = q
-        out.dq_cmd[i] = dq
+        out.q_cmd[i] = self._q2[i]
+        out.dq_cmd[i] = self._dq2[i]
 
         # 4. completion
         out.no_progress_s[i] = 0.0

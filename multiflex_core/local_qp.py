@@ -154,6 +154,7 @@ import scipy.sparse as sp
 from numpy.typing import NDArray
 
 from multiflex_core.errors import ConfigError
+from multiflex_core.robot_description import MAX_NQ
 
 __all__ = [
     "LocalQP",
@@ -164,7 +165,6 @@ __all__ = [
     "collision_rows",
 ]
 
-NQ = 6
 _INF = 1e30  # OSQP_INFTY
 _BOX_TOL = 1e-12  # [rad/s] round-off allowed when the box collapses to a point
 _S_FLOOR = 1e-9  # floor of the log argument s (rows at the edge of d_react stay finite)
@@ -276,8 +276,10 @@ class LocalQPConfig:
             raise ConfigError(where, f"period_s must be > 0, got {self.period_s}")
         for name in ("kp", "kd"):
             arr = np.asarray(getattr(self, name), dtype=float)
-            if arr.ndim == 1 and arr.shape != (NQ,):
-                raise ConfigError(where, f"{name} must be a scalar or {NQ} values, got {arr.shape}")
+            if arr.ndim > 1 or (arr.ndim == 1 and not 1 <= arr.shape[0] <= MAX_NQ):
+                raise ConfigError(
+                    where, f"{name} must be a scalar or one value per joint, got {arr.shape}"
+                )
             if not np.all(np.isfinite(arr)) or np.any(arr < 0.0):
                 raise ConfigError(where, f"{name} must be finite and >= 0, got {arr}")
         if not (self.eps >= 0.0 and math.isfinite(self.eps)):
@@ -340,7 +342,8 @@ class LocalQPStats:
 @numba.njit(cache=True)
 def _decelerate(q, dq, T, lim, dq_out):  # pragma: no cover - numba
     """v = dq - clip(dq, ±ddq_max T), then into the position box where the accel limit allows."""
-    for j in range(NQ):
+    nq = q.shape[0]
+    for j in range(nq):
         a = lim[3, j] * T
         d = dq[j]
         if d > a:
@@ -393,16 +396,17 @@ def _prepare(
     vec rows: v*, lo, hi, -v* (OSQP's q). lu rows: OSQP l, u. Writes iinfo[0] = rows used,
     iinfo[1] = rows ignored (‖g‖ ≈ 0). Returns a _PREP_* code.
     """
+    nq = q.shape[0]
     iinfo[0] = 0
     iinfo[1] = 0
-    for j in range(NQ):
+    for j in range(nq):
         if not (np.isfinite(q[j]) and np.isfinite(dq[j])):
             return _PREP_BAD_STATE
-    for j in range(NQ):
+    for j in range(nq):
         if not (np.isfinite(q_d[j]) and np.isfinite(dq_d[j])):
             return _PREP_BAD_INPUT
     empty = False
-    for j in range(NQ):
+    for j in range(nq):
         c = gain[0, j] * (q_d[j] - q[j]) + gain[1, j] * (dq_d[j] - dq[j])
         vs = c_scale * (dq[j] + 0.5 * T * c)
         vec[0, j] = vs
@@ -420,7 +424,7 @@ def _prepare(
     k = 0
     for i in range(n_rows):
         nrm2 = 0.0
-        for j in range(NQ):
+        for j in range(nq):
             nrm2 += G[i, j] * G[i, j]
         hi_ = h[i]
         if not np.isfinite(nrm2) or math.isnan(hi_) or hi_ == -np.inf:
@@ -432,20 +436,20 @@ def _prepare(
         if hi_ >= _INF:
             continue  # relaxed
         inv = 1.0 / nrm
-        for j in range(NQ):
+        for j in range(nq):
             gs = G[i, j] * inv
             Gs[k, j] = gs
             Ax2d[j, 1 + k] = gs
         hs[k] = hi_ * inv
-        lu[1, NQ + k] = hs[k]
+        lu[1, nq + k] = hs[k]
         k += 1
     iinfo[0] = k
     for i in range(k, max_rows):
-        for j in range(NQ):
+        for j in range(nq):
             Gs[i, j] = 0.0
             Ax2d[j, 1 + i] = 0.0
         hs[i] = _INF
-        lu[1, NQ + i] = _INF
+        lu[1, nq + i] = _INF
     if empty:
         return _PREP_BOX_EMPTY
     return _PREP_OK
@@ -461,35 +465,36 @@ def _qr(act, start, nact, Gs, Q, R):  # pragma: no cover - numba
     (a = -e_{c-6}), c >= 12 collision row c - 12. Returns the number of leading independent
     columns (== nact when all are independent).
     """
+    nq = Q.shape[0]
     for k in range(start, nact):
         c = act[k]
-        for j in range(NQ):
+        for j in range(nq):
             Q[j, k] = 0.0
-        if c < NQ:
+        if c < nq:
             Q[c, k] = 1.0
-        elif c < 2 * NQ:
-            Q[c - NQ, k] = -1.0
+        elif c < 2 * nq:
+            Q[c - nq, k] = -1.0
         else:
-            for j in range(NQ):
-                Q[j, k] = Gs[c - 2 * NQ, j]
+            for j in range(nq):
+                Q[j, k] = Gs[c - 2 * nq, j]
         for i in range(k):
             R[i, k] = 0.0
         for _ in range(2):
             for i in range(k):
                 s = 0.0
-                for j in range(NQ):
+                for j in range(nq):
                     s += Q[j, i] * Q[j, k]
                 R[i, k] += s
-                for j in range(NQ):
+                for j in range(nq):
                     Q[j, k] -= s * Q[j, i]
         nrm = 0.0
-        for j in range(NQ):
+        for j in range(nq):
             nrm += Q[j, k] * Q[j, k]
         nrm = math.sqrt(nrm)
         if nrm < 1e-10:
             return k
         R[k, k] = nrm
-        for j in range(NQ):
+        for j in range(nq):
             Q[j, k] /= nrm
     return nact
 
@@ -500,21 +505,22 @@ def _eq_solve(act, nact, vec, Gs, hs, Q, R, lam, x, w):  # pragma: no cover - nu
 
     With N = Q R: R λ = Q^T v* - R^{-T} b =: w, and x = v* - Q w.
     """
+    nq = vec.shape[1]
     for i in range(nact):
         c = act[i]
-        if c < NQ:
+        if c < nq:
             b = vec[2, c]
-        elif c < 2 * NQ:
-            b = -vec[1, c - NQ]
+        elif c < 2 * nq:
+            b = -vec[1, c - nq]
         else:
-            b = hs[c - 2 * NQ]
+            b = hs[c - 2 * nq]
         s = b
         for m in range(i):
             s -= R[m, i] * lam[m]
         lam[i] = s / R[i, i]  # lam holds R^{-T} b for now
     for i in range(nact):
         s = 0.0
-        for j in range(NQ):
+        for j in range(nq):
             s += Q[j, i] * vec[0, j]
         w[i] = s - lam[i]
     for i in range(nact - 1, -1, -1):
@@ -522,7 +528,7 @@ def _eq_solve(act, nact, vec, Gs, hs, Q, R, lam, x, w):  # pragma: no cover - nu
         for m in range(i + 1, nact):
             s -= R[i, m] * lam[m]
         lam[i] = s / R[i, i]
-    for j in range(NQ):
+    for j in range(nq):
         s = vec[0, j]
         for i in range(nact):
             s -= Q[j, i] * w[i]
@@ -545,6 +551,7 @@ def _active_set(
     fw rows: λ, a, z, r, w, candidate |y|; iw rows: active set, candidates.
     Writes iinfo[2] = pivots, iinfo[3] = active collision rows. Returns an _AS_* code.
     """
+    nq = vec.shape[1]
     lam = fw[0]
     a = fw[1]
     z = fw[2]
@@ -553,29 +560,29 @@ def _active_set(
     cand_val = fw[5]
     act = iw[0]
     cand = iw[1]
-    n_con = 2 * NQ + n_rows
+    n_con = 2 * nq + n_rows
     nact = 0
     iinfo[2] = 0
     iinfo[3] = 0
     if use_y:
         nc = 0
         ymax = 0.0
-        for i in range(NQ + n_rows):
+        for i in range(nq + n_rows):
             if abs(y[i]) > ymax:
                 ymax = abs(y[i])
         thr = 1e-6 * (1.0 + ymax)
-        for i in range(NQ + n_rows):
+        for i in range(nq + n_rows):
             yi = y[i]
             if yi > thr:
-                cand[nc] = i if i < NQ else NQ + i  # row i-NQ -> constraint 2NQ + i - NQ
+                cand[nc] = i if i < nq else nq + i  # row i-nq -> constraint 2NQ + i - nq
                 cand_val[nc] = yi
                 nc += 1
-            elif yi < -thr and i < NQ:
-                cand[nc] = NQ + i
+            elif yi < -thr and i < nq:
+                cand[nc] = nq + i
                 cand_val[nc] = -yi
                 nc += 1
         for _ in range(nc):
-            if nact == NQ:
+            if nact == nq:
                 break
             best = -1
             bv = 0.0
@@ -604,7 +611,7 @@ def _active_set(
             nact -= 1
             _qr(act, worst, nact, Gs, Q, R)
     else:
-        for j in range(NQ):
+        for j in range(nq):
             x[j] = vec[0, j]
 
     it = 0
@@ -620,37 +627,37 @@ def _active_set(
                     break
             if isact:
                 continue
-            if c < NQ:
+            if c < nq:
                 s = x[c] - vec[2, c]
-            elif c < 2 * NQ:
-                s = vec[1, c - NQ] - x[c - NQ]
+            elif c < 2 * nq:
+                s = vec[1, c - nq] - x[c - nq]
             else:
-                s = -hs[c - 2 * NQ]
-                for j in range(NQ):
-                    s += Gs[c - 2 * NQ, j] * x[j]
+                s = -hs[c - 2 * nq]
+                for j in range(nq):
+                    s += Gs[c - 2 * nq, j] * x[j]
             if s > sp:
                 sp = s
                 p = c
         if p < 0:
             cnt = 0
             for i in range(nact):
-                if act[i] >= 2 * NQ:
+                if act[i] >= 2 * nq:
                     cnt += 1
             iinfo[2] = it
             iinfo[3] = cnt
             return _AS_OPTIMAL
-        for j in range(NQ):
+        for j in range(nq):
             a[j] = 0.0
-        if p < NQ:
+        if p < nq:
             a[p] = 1.0
             bp = vec[2, p]
-        elif p < 2 * NQ:
-            a[p - NQ] = -1.0
-            bp = -vec[1, p - NQ]
+        elif p < 2 * nq:
+            a[p - nq] = -1.0
+            bp = -vec[1, p - nq]
         else:
-            for j in range(NQ):
-                a[j] = Gs[p - 2 * NQ, j]
-            bp = hs[p - 2 * NQ]
+            for j in range(nq):
+                a[j] = Gs[p - 2 * nq, j]
+            bp = hs[p - 2 * nq]
         lam_p = 0.0
         while True:
             it += 1
@@ -660,11 +667,11 @@ def _active_set(
             # z = (I - Q Q^T) a (primal direction), r = R^{-1} Q^T a (dual direction)
             for i in range(nact):
                 s = 0.0
-                for j in range(NQ):
+                for j in range(nq):
                     s += Q[j, i] * a[j]
                 w[i] = s
             zz = 0.0
-            for j in range(NQ):
+            for j in range(nq):
                 s = a[j]
                 for i in range(nact):
                     s -= Q[j, i] * w[i]
@@ -684,14 +691,14 @@ def _active_set(
                         t1 = ratio
                         kdrop = i
             s = -bp
-            for j in range(NQ):
+            for j in range(nq):
                 s += a[j] * x[j]
             t2 = s / zz if zz > 1e-18 else np.inf
             if t1 == np.inf and t2 == np.inf:
                 iinfo[2] = it
                 return _AS_INFEASIBLE
             if t2 <= t1:  # full step: p becomes active
-                for j in range(NQ):
+                for j in range(nq):
                     x[j] -= t2 * z[j]
                 for i in range(nact):
                     lam[i] -= t2 * r[i]
@@ -702,7 +709,7 @@ def _active_set(
                 break
             # partial step: constraint kdrop's multiplier reaches zero and it leaves
             if t2 < np.inf:
-                for j in range(NQ):
+                for j in range(nq):
                     x[j] -= t1 * z[j]
             for i in range(nact):
                 lam[i] -= t1 * r[i]
@@ -717,7 +724,8 @@ def _active_set(
 @numba.njit(cache=True)
 def _finish(x, vec, Gs, hs, n_rows, dq_out):  # pragma: no cover - numba
     """Clip x into the box, write dq_out; return the max violation of the (unit) rows."""
-    for j in range(NQ):
+    nq = vec.shape[1]
+    for j in range(nq):
         v = x[j]
         if v < vec[1, j]:
             v = vec[1, j]
@@ -727,7 +735,7 @@ def _finish(x, vec, Gs, hs, n_rows, dq_out):  # pragma: no cover - numba
     worst = 0.0
     for i in range(n_rows):
         s = -hs[i]
-        for j in range(NQ):
+        for j in range(nq):
             s += Gs[i, j] * dq_out[j]
         if s > worst:
             worst = s
@@ -738,6 +746,7 @@ def _finish(x, vec, Gs, hs, n_rows, dq_out):  # pragma: no cover - numba
 def _rows_kernel(
     normals, J, v_r, dist, m, alpha, d_react, d_eq, G_out, h_out, dist_out, idx_out
 ):  # pragma: no cover - numba
+    nq = G_out.shape[1]
     cap = G_out.shape[0]
     has_idx = idx_out.shape[0] >= cap
     inv_span = 1.0 / (d_react - d_eq)
@@ -766,7 +775,7 @@ def _rows_kernel(
         for k in range(3):
             nv += normals[p, k] * v_r[p, k]
         h_out[slot] = -nv - alpha * math.log(s)
-        for j in range(NQ):
+        for j in range(nq):
             g = 0.0
             for k in range(3):
                 g -= normals[p, k] * J[p, k, j]
@@ -778,7 +787,6 @@ def _rows_kernel(
 
 
 _NO_IDX = np.zeros(0, dtype=np.int64)
-_SHAPE6 = (NQ,)
 _HOT_KERNELS = (_prepare, _active_set, _finish, _decelerate)
 
 
@@ -826,7 +834,7 @@ def collision_rows(
     cap = G_out.shape[0]
     if (
         mm > dist.shape[0] or mm > normals.shape[0] or mm > J.shape[0] or mm > v_r.shape[0]
-        or G_out.shape[1] != NQ or h_out.shape[0] < cap or dist_out.shape[0] < cap
+        or G_out.shape[1] != J.shape[2] or h_out.shape[0] < cap or dist_out.shape[0] < cap
         or (idx_out is not None and idx_out.shape[0] < cap)
     ):  # fmt: skip
         raise ValueError("collision_rows: inconsistent array shapes")  # the kernel does not check
@@ -905,13 +913,18 @@ class LocalQP:
         ddq_max: NDArray[np.float64],
     ) -> None:
         self.cfg = cfg
-        self._lim = np.zeros((4, NQ))
+        nq = int(np.size(q_min))
+        if not 1 <= nq <= MAX_NQ:
+            raise ConfigError("local_qp", f"q_min must be 1..{MAX_NQ} values, got {q_min!r}")
+        self.nq = nq
+        self._shape = (nq,)
+        self._lim = np.zeros((4, nq))
         for row, (name, arr) in enumerate(
             (("q_min", q_min), ("q_max", q_max), ("dq_max", dq_max), ("ddq_max", ddq_max))
         ):
             a = np.array(arr, dtype=np.float64).reshape(-1)
-            if a.shape != (NQ,) or not np.all(np.isfinite(a)):
-                raise ConfigError("local_qp", f"{name} must be {NQ} finite values, got {arr!r}")
+            if a.shape != (nq,) or not np.all(np.isfinite(a)):
+                raise ConfigError("local_qp", f"{name} must be {nq} finite values, got {arr!r}")
             self._lim[row] = a
         self.q_min, self.q_max, self.dq_max, self.ddq_max = (self._lim[i] for i in range(4))
         if np.any(self.q_min >= self.q_max):
@@ -921,39 +934,44 @@ class LocalQP:
         self._lim.flags.writeable = False
         T = cfg.period_s
         self._T = T
-        self._gain = np.zeros((2, NQ))
-        self._gain[0] = np.broadcast_to(np.asarray(cfg.kp, dtype=np.float64), (NQ,))
-        self._gain[1] = np.broadcast_to(np.asarray(cfg.kd, dtype=np.float64), (NQ,))
+        self._gain = np.zeros((2, nq))
+        for row, name in enumerate(("kp", "kd")):
+            g = np.asarray(getattr(cfg, name), dtype=np.float64)
+            if g.ndim == 1 and g.shape != (nq,):
+                raise ConfigError(
+                    "local_planner", f"{name} must be a scalar or {nq} values, got {g.shape}"
+                )
+            self._gain[row] = np.broadcast_to(g, (nq,))
         self._c_scale = 1.0 / (1.0 + cfg.eps * T * T)
         mr = cfg.max_rows
         self.max_rows = mr
-        m = NQ + mr
+        m = nq + mr
         self._feas_tol = float(cfg.feas_tol)
         self._max_as_iter = int(cfg.max_active_set_iter)
 
         # problem buffers: vec rows v*, lo, hi, -v*; lu rows OSQP l, u
-        self._vec = np.zeros((4, NQ))
-        self._Gs = np.zeros((mr, NQ))
+        self._vec = np.zeros((4, nq))
+        self._Gs = np.zeros((mr, nq))
         self._hs = np.full(mr, _INF)
         self._lu = np.empty((2, m))
         self._lu[0] = -_INF
         self._lu[1] = _INF
-        self._lu[0, :NQ] = -1.0
-        self._lu[1, :NQ] = 1.0
+        self._lu[0, :nq] = -1.0
+        self._lu[1, :nq] = 1.0
         self._l = self._lu[0]
         self._u = self._lu[1]
         self._qv = self._vec[3]
         self._iinfo = np.zeros(4, dtype=np.int64)
         # A = [I6; G_max] in CSC: column j holds row j (the 1) then rows 6..6+mr-1 (dense)
-        indptr = np.arange(0, NQ * (1 + mr) + 1, 1 + mr, dtype=np.int64)
-        indices = np.empty((NQ, 1 + mr), dtype=np.int64)
-        indices[:, 0] = np.arange(NQ)
-        indices[:, 1:] = NQ + np.arange(mr)
-        self._Ax = np.zeros(NQ * (1 + mr))
-        self._Ax2d = self._Ax.reshape(NQ, 1 + mr)
+        indptr = np.arange(0, nq * (1 + mr) + 1, 1 + mr, dtype=np.int64)
+        indices = np.empty((nq, 1 + mr), dtype=np.int64)
+        indices[:, 0] = np.arange(nq)
+        indices[:, 1:] = nq + np.arange(mr)
+        self._Ax = np.zeros(nq * (1 + mr))
+        self._Ax2d = self._Ax.reshape(nq, 1 + mr)
         self._Ax2d[:, 0] = 1.0
-        A = sp.csc_matrix((self._Ax.copy(), indices.reshape(-1), indptr), shape=(m, NQ))
-        P = sp.csc_matrix(sp.identity(NQ, format="csc"))
+        A = sp.csc_matrix((self._Ax.copy(), indices.reshape(-1), indptr), shape=(m, nq))
+        P = sp.csc_matrix(sp.identity(nq, format="csc"))
         self._prob = osqp.OSQP()
         self._prob.setup(
             P, self._qv.copy(), A, self._l.copy(), self._u.copy(),
@@ -967,10 +985,10 @@ class LocalQP:
         self._solver = self._prob._solver
 
         # exact-finish work buffers
-        self._x = np.zeros(NQ)
-        self._Q = np.zeros((NQ, NQ + 1))
-        self._R = np.zeros((NQ + 1, NQ + 1))
-        width = 2 * NQ + mr
+        self._x = np.zeros(nq)
+        self._Q = np.zeros((nq, nq + 1))
+        self._R = np.zeros((nq + 1, nq + 1))
+        width = 2 * nq + mr
         self._fw = np.zeros((6, width))
         self._iw = np.zeros((2, width), dtype=np.int64)
         self._y0 = np.zeros(m)
@@ -1038,18 +1056,19 @@ class LocalQP:
         Returns:
             The status; negative: the deceleration fallback was commanded and counted.
         """
+        shp = self._shape
         try:
             if (
-                q.shape != _SHAPE6 or dq.shape != _SHAPE6 or q_d.shape != _SHAPE6
-                or dq_d.shape != _SHAPE6 or dq_out.shape != _SHAPE6 or G.ndim != 2
-                or G.shape[1] != NQ or G.shape[0] < n_rows or h.shape[0] < n_rows
+                q.shape != shp or dq.shape != shp or q_d.shape != shp
+                or dq_d.shape != shp or dq_out.shape != shp or G.ndim != 2
+                or G.shape[1] != self.nq or G.shape[0] < n_rows or h.shape[0] < n_rows
             ):  # fmt: skip
                 raise ValueError("local QP input of the wrong shape")  # kernels do not check
             status = self._solve(q, dq, q_d, dq_d, G, h, n_rows, dq_out)
         except Exception:  # the one boundary: a fault is a status, never an exception
             status = QPStatus.FALLBACK_FAULT
             try:
-                if q.shape == _SHAPE6 and dq.shape == _SHAPE6 and dq_out.shape == _SHAPE6:
+                if q.shape == shp and dq.shape == shp and dq_out.shape == shp:
                     _decelerate(q, dq, self._T, self._lim, dq_out)
                 else:
                     dq_out[:] = 0.0
@@ -1141,9 +1160,10 @@ class LocalQP:
     def _warm_up(self) -> None:
         """Run every kernel and OSQP once (numba compiles/loads here, not in the hot path)."""
         q = 0.5 * (self.q_min + self.q_max)
-        dq = np.zeros(NQ)
-        out = np.zeros(NQ)
-        G = np.zeros((2, NQ))
+        nq = self.nq
+        dq = np.zeros(nq)
+        out = np.zeros(nq)
+        G = np.zeros((2, nq))
         G[0, 0] = 1.0
         G[1, 0] = -1.0
         h = np.array([-1.0, -1.0])
@@ -1151,13 +1171,13 @@ class LocalQP:
         self._solve(q, dq, q, dq, G, h, 0, out)  # closed form
         h[:] = 0.0
         self._solve(q, dq, q + 0.01, dq, G, h, 1, out)  # one active row
-        self._solve(q, np.full(NQ, np.nan), q, dq, G, h, 1, out)  # bad state
-        self._solve(q, dq, np.full(NQ, np.nan), dq, G, h, 1, out)  # bad input: decelerate
+        self._solve(q, np.full(nq, np.nan), q, dq, G, h, 1, out)  # bad state
+        self._solve(q, dq, np.full(nq, np.nan), dq, G, h, 1, out)  # bad input: decelerate
         nrm = np.zeros((1, 3))
         nrm[0, 0] = 1.0
         collision_rows(
-            nrm, np.zeros((1, 3, NQ)), np.zeros((1, 3)), np.array([0.05]), self.cfg,
-            np.zeros((self.max_rows, NQ)), np.zeros(self.max_rows), np.zeros(self.max_rows),
+            nrm, np.zeros((1, 3, nq)), np.zeros((1, 3)), np.array([0.05]), self.cfg,
+            np.zeros((self.max_rows, nq)), np.zeros(self.max_rows), np.zeros(self.max_rows),
         )  # fmt: skip
         self._counts[:] = 0
         self.stats = LocalQPStats()

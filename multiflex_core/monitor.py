@@ -142,12 +142,14 @@ class ClearanceMonitor:
         self.robots[i].set_holding(holding)
 
     def distances(self, q: NDArray[np.float64], reactive: NDArray[np.bool_]) -> tuple[float, float]:
-        """(separation, clearance) for measured joints ``q`` (R, 6) and reactive flags (R,).
+        """(separation, clearance) for measured joints ``q`` (R, nq_max) and reactive flags (R,).
+
+        Row ``i`` holds robot ``i``'s joints in its first ``nq_i`` columns.
 
         Exact capsule distances (the numba kernels of :mod:`multiflex_core.geometry`), inactive
         capsules (an empty held-part slot) and structural static pairs left out.
         """
-        caps = [r.capsules(q[i]) for i, r in enumerate(self.robots)]
+        caps = [r.capsules(q[i][: r.nq]) for i, r in enumerate(self.robots)]
         sep = float("inf")
         n = len(self.robots)
         for i in range(n):

@@ -3,7 +3,7 @@ and the controller emulator.
 
 Pure: no clock, no socket, no randomness. ``step`` advances a :class:`PlantState`
 in place by ``dt`` toward a commanded joint position; ``decelerate`` brings it to
-rest (protective stop). Both are compiled numba kernels on (6,) float64 arrays and
+rest (protective stop). Both are compiled numba kernels on (nq,) float64 arrays and
 allocate nothing (about 1 µs per call, see ``tests/core/test_plant.py``).
 
 Model (per joint, independently; discrete time, step ``T = dt``):
@@ -57,18 +57,20 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from .errors import ConfigError
+from .robot_description import MAX_NQ
 
-__all__ = ["NQ", "PlantParams", "PlantState", "decelerate", "step"]
-
-NQ = 6
-"""Number of joints of the plant."""
+__all__ = ["PlantParams", "PlantState", "decelerate", "step"]
 
 
-def _vec6(name: str, value: ArrayLike) -> NDArray[np.float64]:
+def _vec(name: str, value: ArrayLike, nq: int | None) -> NDArray[np.float64]:
     a = np.array(value, dtype=np.float64).reshape(-1)
-    if a.shape != (NQ,):
+    if nq is None and not 1 <= a.shape[0] <= MAX_NQ:
         raise ConfigError(
-            f"PlantParams.{name}", f"expected {NQ} values, got shape {np.shape(value)}"
+            f"PlantParams.{name}", f"expected 1..{MAX_NQ} values, got shape {np.shape(value)}"
+        )
+    if nq is not None and a.shape != (nq,):
+        raise ConfigError(
+            f"PlantParams.{name}", f"expected {nq} values (as q_min), got shape {np.shape(value)}"
         )
     if not np.all(np.isfinite(a)):
         raise ConfigError(f"PlantParams.{name}", f"values must be finite, got {a.tolist()}")
@@ -78,7 +80,7 @@ def _vec6(name: str, value: ArrayLike) -> NDArray[np.float64]:
 
 @dataclass(frozen=True, slots=True, eq=False)
 class PlantParams:
-    """Limits and servo dynamics of one robot. Arrays are (6,) float64, read-only copies.
+    """Limits and servo dynamics of one robot. Arrays are (nq,) float64, read-only copies.
 
     Attributes:
         q_min: lower joint limits [rad].
@@ -95,8 +97,11 @@ class PlantParams:
     tau_s: float = 0.0
 
     def __post_init__(self) -> None:
+        nq: int | None = None
         for name in ("q_min", "q_max", "dq_max", "ddq_max"):
-            object.__setattr__(self, name, _vec6(name, getattr(self, name)))
+            a = _vec(name, getattr(self, name), nq)
+            nq = a.shape[0]
+            object.__setattr__(self, name, a)
         if not np.all(self.q_min < self.q_max):
             raise ConfigError("PlantParams", "q_min must be < q_max for every joint")
         if not np.all(self.dq_max > 0.0):
@@ -135,9 +140,12 @@ class PlantState:
     __slots__ = ("q", "dq", "q_cmd_prev")
 
     def __init__(self, q: ArrayLike, dq: ArrayLike | None = None) -> None:
-        self.q: NDArray[np.float64] = np.array(q, dtype=np.float64).reshape(NQ)
+        self.q: NDArray[np.float64] = np.array(q, dtype=np.float64).reshape(-1)
+        nq = self.q.shape[0]
+        if not 1 <= nq <= MAX_NQ:
+            raise ValueError(f"PlantState: q must have 1..{MAX_NQ} joints, got {nq}")
         self.dq: NDArray[np.float64] = (
-            np.zeros(NQ) if dq is None else np.array(dq, dtype=np.float64).reshape(NQ)
+            np.zeros(nq) if dq is None else np.array(dq, dtype=np.float64).reshape(nq)
         )
         self.q_cmd_prev: NDArray[np.float64] = self.q.copy()
         """The previous step's (clipped) command [rad] (feed-forward; internal)."""
@@ -247,7 +255,7 @@ def _step_kernel(
 
 
 def step(state: PlantState, q_cmd: NDArray[np.float64], dt: float, params: PlantParams) -> None:
-    """Advance ``state`` in place by ``dt`` [s] toward the joint command ``q_cmd`` (6,) [rad].
+    """Advance ``state`` in place by ``dt`` [s] toward the joint command ``q_cmd`` (nq,) [rad].
 
     Never exceeds ``dq_max`` or ``ddq_max`` (for a state that starts within them)
     and never leaves ``[q_min, q_max]`` (for a state that starts inside). A command

@@ -175,18 +175,21 @@ class TimingFaults:
         cfg: the faults.
         rng: the generator (the simulation seed's).
         n_robots: robots.
+        nq_max: width of the state arrays (the largest joint count of the cell).
     """
 
-    def __init__(self, cfg: FaultConfig, rng: np.random.Generator, n_robots: int) -> None:
+    def __init__(
+        self, cfg: FaultConfig, rng: np.random.Generator, n_robots: int, nq_max: int = 6
+    ) -> None:
         self.cfg = cfg
         self.rng = rng
         self.n = n_robots
         depth = max(1, int(cfg.state_delay_max)) + 1
-        self._hist_q = np.zeros((depth, n_robots, 6))
-        self._hist_dq = np.zeros((depth, n_robots, 6))
+        self._hist_q = np.zeros((depth, n_robots, nq_max))
+        self._hist_dq = np.zeros((depth, n_robots, nq_max))
         self._k = 0  # states pushed so far
-        self._seen_q = np.zeros((n_robots, 6))
-        self._seen_dq = np.zeros((n_robots, 6))
+        self._seen_q = np.zeros((n_robots, nq_max))
+        self._seen_dq = np.zeros((n_robots, nq_max))
         self._skip = 0
         self.missed_periods = 0
         self.stale_states = 0
@@ -194,7 +197,7 @@ class TimingFaults:
         self.delayed_plans = 0
 
     def push_state(self, q: NDArray[np.float64], dq: NDArray[np.float64]) -> None:
-        """The true controller states (R, 6) of this period."""
+        """The true controller states (R, nq_max) of this period."""
         d = self._hist_q.shape[0]
         self._hist_q[self._k % d] = q
         self._hist_dq[self._k % d] = dq
@@ -204,7 +207,7 @@ class TimingFaults:
         self._k += 1
 
     def delivered(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-        """The states (R, 6) the local planner and the planner see this period (stale or fresh)."""
+        """The states (R, nq_max) the local planner and the planner see (stale or fresh)."""
         c = self.cfg
         d = self._hist_q.shape[0]
         for i in range(self.n):
@@ -450,7 +453,7 @@ class Simulation:
         # timing faults continue the seed's generator after the arrival times (none: no draws)
         self.faults: TimingFaults | None = None
         if cfg.faults is not None and cfg.faults.active:
-            self.faults = TimingFaults(cfg.faults, rng, len(self.names))
+            self.faults = TimingFaults(cfg.faults, rng, len(self.names), self.local.nq_max)
 
     def max_steps(self) -> int:
         """Periods :meth:`run` runs at most (``max_time_s``, or the liveness bound + two
@@ -473,10 +476,11 @@ class Simulation:
         """
         n = len(self.names)
         T = self.T
-        inp = LocalPlannerInput.zeros(n)
-        out = LocalPlannerOutput.zeros(n)
+        nq = self.local.nq  # robot i's joints: the first nq[i] columns of the (R, nq_max) arrays
+        inp = LocalPlannerInput.zeros(n, self.local.nq_max)
+        out = LocalPlannerOutput.zeros(n, self.local.nq_max)
         for i in range(n):
-            inp.q[i] = self.plants[i].q
+            inp.q[i, : nq[i]] = self.plants[i].q
             self.local.resync(i, self.plants[i].q)
         reactive = np.ones(n, dtype=bool)
         next_plan = 0.0
@@ -516,14 +520,14 @@ class Simulation:
                     break
             inp.t = t
             for i in range(n):
-                inp.q[i] = self.plants[i].q
-                inp.dq[i] = self.plants[i].dq
+                inp.q[i, : nq[i]] = self.plants[i].q
+                inp.dq[i, : nq[i]] = self.plants[i].dq
             st = self.local.update(inp, out)
             if st != 0:
                 qp_bad += 1
             for i in range(n):
-                step(self.plants[i], out.q_cmd[i], T, self.plant_params[i])
-                inp.q[i] = self.plants[i].q
+                step(self.plants[i], out.q_cmd[i, : nq[i]], T, self.plant_params[i])
+                inp.q[i, : nq[i]] = self.plants[i].q
             self.monitor.update(t + T, inp.q, reactive)
             self.reactive = reactive
             t_next = self.clock.advance(T)
@@ -559,27 +563,28 @@ class Simulation:
         assert faults is not None
         n = len(self.names)
         T = self.T
-        q_true = np.zeros((n, 6))
-        dq_true = np.zeros((n, 6))
+        nq = self.local.nq
+        q_true = np.zeros((n, self.local.nq_max))
+        dq_true = np.zeros((n, self.local.nq_max))
         pending: list[tuple[int, int, Any]] = []  # (due step, robot, command), in order
         last_due = [0] * n
         for i in range(n):  # a loop that misses its first period holds the start pose
-            out.q_cmd[i] = self.plants[i].q
+            out.q_cmd[i, : nq[i]] = self.plants[i].q
         next_plan = 0.0
         event_pending = True
         steps = 0
         while steps < max_steps:
             t = self.clock.now()
             for i in range(n):
-                q_true[i] = self.plants[i].q
-                dq_true[i] = self.plants[i].dq
+                q_true[i, : nq[i]] = self.plants[i].q
+                dq_true[i, : nq[i]] = self.plants[i].dq
             faults.push_state(q_true, dq_true)
             q_seen, dq_seen = faults.delivered()
             runs = faults.loop_runs()
             if event_pending or t >= next_plan - 1e-12:
                 for i, name in enumerate(self.names):
                     moving = bool(np.max(np.abs(dq_seen[i])) > 1e-3)
-                    self.planner.observe(name, q_seen[i].copy(), moving)
+                    self.planner.observe(name, q_seen[i, : nq[i]].copy(), moving)
                 for c in self.planner.cycle(t):
                     i = self.names.index(c.robot)
                     due = max(steps + faults.plan_delay(), last_due[i])
@@ -616,8 +621,8 @@ class Simulation:
                 self.local.update(inp, out)
             # a missed period: the controllers hold (track) the last setpoint
             for i in range(n):
-                step(self.plants[i], out.q_cmd[i], T, self.plant_params[i])
-                q_true[i] = self.plants[i].q
+                step(self.plants[i], out.q_cmd[i, : nq[i]], T, self.plant_params[i])
+                q_true[i, : nq[i]] = self.plants[i].q
             self.monitor.update(t + T, q_true, reactive)
             self.reactive = reactive
             t_next = self.clock.advance(T)
@@ -634,7 +639,7 @@ class Simulation:
                     if h is not None:
                         self.local.set_holding(i, h)
                         self.monitor.set_holding(i, h)
-                    self.planner.observe(name, q_seen[i].copy(), False)
+                    self.planner.observe(name, q_seen[i, : nq[i]].copy(), False)
                     self.planner.on_done(name, seq, t_next)
                     event_pending = True
                 elif out.phase[i] == int(RobotPhase.FAULT):

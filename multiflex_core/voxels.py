@@ -62,6 +62,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from .errors import MultiflexError
+from .kinematics import SerialChain, batch_capsules_kernel
 
 if TYPE_CHECKING:  # pragma: no cover
     from .robot import RobotModel
@@ -858,72 +859,6 @@ def path_samples(path: ArrayLike, lever: NDArray[np.float64], step: float) -> ND
     return np.concatenate(chunks, axis=0)
 
 
-@numba.njit(cache=True)
-def _batch_fk_kernel(
-    Q: NDArray[np.float64],
-    X_R: NDArray[np.float64],
-    X_t: NDArray[np.float64],
-    axes: NDArray[np.float64],
-    cap_joint: NDArray[np.int64],
-    cap_local: NDArray[np.float64],
-    out: NDArray[np.float64],
-) -> None:
-    """World capsule end points for many configurations of a revolute serial chain.
-
-    ``T_j = T_{j-1} · X_j · Rot(axis_j, q_j)``, ``T_0 = I``; capsule points ``T_{j(c)} p``.
-    """
-    nj = X_R.shape[0]
-    R = np.empty((nj, 3, 3))
-    t = np.empty((nj, 3))
-    M = np.empty((3, 3))
-    for s in range(Q.shape[0]):
-        for a in range(3):
-            for b in range(3):
-                R[0, a, b] = 1.0 if a == b else 0.0
-            t[0, a] = 0.0
-        for j in range(1, nj):
-            # parent · X_j
-            for a in range(3):
-                t[j, a] = t[j - 1, a]
-                for b in range(3):
-                    t[j, a] += R[j - 1, a, b] * X_t[j, b]
-                    acc = 0.0
-                    for k in range(3):
-                        acc += R[j - 1, a, k] * X_R[j, k, b]
-                    M[a, b] = acc
-            # · Rot(axis, q)  (Rodrigues)
-            x = axes[j, 0]
-            y = axes[j, 1]
-            z = axes[j, 2]
-            c = math.cos(Q[s, j - 1])
-            sn = math.sin(Q[s, j - 1])
-            C = 1.0 - c
-            r00 = c + x * x * C
-            r01 = x * y * C - z * sn
-            r02 = x * z * C + y * sn
-            r10 = y * x * C + z * sn
-            r11 = c + y * y * C
-            r12 = y * z * C - x * sn
-            r20 = z * x * C - y * sn
-            r21 = z * y * C + x * sn
-            r22 = c + z * z * C
-            for a in range(3):
-                m0 = M[a, 0]
-                m1 = M[a, 1]
-                m2 = M[a, 2]
-                R[j, a, 0] = m0 * r00 + m1 * r10 + m2 * r20
-                R[j, a, 1] = m0 * r01 + m1 * r11 + m2 * r21
-                R[j, a, 2] = m0 * r02 + m1 * r12 + m2 * r22
-        for ci in range(cap_joint.shape[0]):
-            j = cap_joint[ci]
-            for e in range(2):
-                for a in range(3):
-                    acc = t[j, a]
-                    for b in range(3):
-                        acc += R[j, a, b] * cap_local[ci, e, b]
-                    out[s, ci, e, a] = acc
-
-
 class BatchFK:
     """Capsule end points for many configurations at once (a numba kernel).
 
@@ -952,34 +887,16 @@ class BatchFK:
             self.fast = False
 
     def _setup(self) -> None:
-        import pinocchio as pin
-
         robot = self.robot
         model = robot.pin_model
         specs = robot.capsule_specs
         nq = int(robot.nq)
         if model.njoints != nq + 1 or model.nq != nq:
             raise ValueError("not a plain serial chain")
-        data = model.createData()
-        q0 = np.zeros(nq)
-        pin.forwardKinematics(model, data, q0)
-        nj = model.njoints
-        self._X_R = np.zeros((nj, 3, 3))
-        self._X_t = np.zeros((nj, 3))
-        self._axes = np.zeros((nj, 3))
-        for j in range(1, nj):
-            if model.joints[j].nq != 1 or model.joints[j].idx_q != j - 1:
-                raise ValueError("not a revolute chain in q order")
-            if model.parents[j] != j - 1:
-                raise ValueError("not a serial chain")
-            self._X_R[j] = model.jointPlacements[j].rotation
-            self._X_t[j] = model.jointPlacements[j].translation
-            J = pin.computeJointJacobian(model, data, q0, j)
-            w = J[3:, model.joints[j].idx_v]
-            v = J[:3, model.joints[j].idx_v]
-            if np.linalg.norm(v) > 1e-12 or abs(np.linalg.norm(w) - 1.0) > 1e-9:
-                raise ValueError("not a revolute joint through its frame origin")
-            self._axes[j] = w
+        chain = SerialChain.from_pinocchio(model, strict=True)
+        self._X_R = chain.X_R
+        self._X_t = chain.X_t
+        self._axes = chain.axes
         cj = np.zeros(len(specs), dtype=np.int64)
         cl = np.zeros((len(specs), 2, 3))
         for c, spec in enumerate(specs):
@@ -994,7 +911,7 @@ class BatchFK:
 
     def _kernel(self, Q: NDArray[np.float64]) -> NDArray[np.float64]:
         out = np.empty((Q.shape[0], self.n_caps, 2, 3))
-        _batch_fk_kernel(
+        batch_capsules_kernel(
             np.ascontiguousarray(Q, dtype=np.float64), self._X_R, self._X_t, self._axes,
             self._cap_joint, self._cap_local, out,
         )  # fmt: skip

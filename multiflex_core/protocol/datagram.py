@@ -1,31 +1,40 @@
 """The controller datagram layout: RT local planner <-> robot controller (emulator), UDP.
 
 One datagram is one MessagePack array ``[MAGIC, VERSION, type, fields...]``, at most
-:data:`MAX_DATAGRAM_BYTES` bytes. ``MAGIC = 0x4D46`` ("MF"), ``VERSION = 1``.
+:data:`MAX_DATAGRAM_BYTES` bytes. ``MAGIC = 0x4D46`` ("MF"), ``VERSION = 2``.
+
+The datagrams that carry joint vectors (WELCOME, SETPOINT, STATE) state their joint count
+``n`` (1..:data:`MAX_NQ`) right after the type, and every vector of the datagram has exactly
+``n`` elements; a robot of any joint count speaks the same layout. (Version 1 had no ``n`` and
+fixed ``q`` at 6 values; a version-1 datagram is refused with "unsupported version".)
 
 ======== ========== ====================================================================
 type     direction  fields (after ``MAGIC, VERSION, type``)
 ======== ========== ====================================================================
 HELLO    client→ctl ``nonce`` u32, ``robot`` str (may be "" = any)
-WELCOME  ctl→client ``nonce`` u32 (echo), ``session`` u32 ≥ 1, ``robot`` str, ``period_s``
-                    float > 0, ``q`` [6 float] (current measured position)
-SETPOINT client→ctl ``session`` u32, ``seq`` u63, ``t`` float [s, client clock], ``q`` [6]
+WELCOME  ctl→client ``n``, ``nonce`` u32 (echo), ``session`` u32 ≥ 1, ``robot`` str,
+                    ``period_s`` float > 0, ``q`` [n float] (current measured position)
+SETPOINT client→ctl ``n``, ``session`` u32, ``seq`` u63, ``t`` float [s, client clock],
+                    ``q`` [n]
 RESET    client→ctl ``session`` u32 — clear a protective stop / fault (robot at rest)
 BYE      client→ctl ``session`` u32 — end the session (the robot brakes and holds)
-STATE    ctl→client ``session`` u32, ``seq`` u63 (controller period counter), ``seq_ack``
-                    u63 (newest accepted setpoint, 0 = none), ``rejected_seq`` u63 (newest
-                    rejected setpoint, 0 = none), ``t`` float [s, controller clock],
-                    ``q`` [6], ``dq`` [6], ``status`` (:class:`ControllerStatus`), ``faults``
-                    (:class:`Fault` bit flags, latched until RESET), ``counters``
+STATE    ctl→client ``n``, ``session`` u32, ``seq`` u63 (controller period counter),
+                    ``seq_ack`` u63 (newest accepted setpoint, 0 = none), ``rejected_seq``
+                    u63 (newest rejected setpoint, 0 = none), ``t`` float [s, controller
+                    clock], ``q`` [n], ``dq`` [n], ``status`` (:class:`ControllerStatus`),
+                    ``faults`` (:class:`Fault` bit flags, latched until RESET), ``counters``
                     [len(:data:`COUNTER_NAMES`) u63] (see :class:`ControllerCounters`)
 ======== ========== ====================================================================
 
-Session: the client sends HELLO; the controller answers WELCOME with a session token;
-every later client datagram carries it. Setpoint ``seq`` numbers increase by one per
-client period. Joint values [rad], velocities [rad/s].
+Session: the client sends HELLO; the controller answers WELCOME with a session token and
+its joint count; every later client datagram carries the token. Setpoint ``seq`` numbers
+increase by one per client period. Joint values [rad], velocities [rad/s].
 
 :func:`decode` validates everything (magic, version, type, arity, types, integer
-ranges, 6-vectors of finite floats, string lengths, size cap) and raises
+ranges, the joint count, n-vectors of finite floats, string lengths, size cap) and, when
+given the receiver's joint count (``decode(data, nq=...)``), that the datagram's ``n``
+matches it — a setpoint for a 7-axis arm sent to a 6-axis controller is a clear
+"carries 7 joints, this robot has 6", never a crash or a silent truncation. It raises
 :class:`~multiflex_core.errors.ProtocolError` — and nothing else — for any bad
 input. Encoders trust their arguments (the hot path) and produce exactly what
 ``decode`` accepts when given valid values.
@@ -43,11 +52,13 @@ import msgpack
 import numpy as np
 
 from multiflex_core.errors import ProtocolError
+from multiflex_core.robot_description import MAX_NQ as _MAX_NQ
 
 __all__ = [
     "COUNTER_NAMES",
     "MAGIC",
     "MAX_DATAGRAM_BYTES",
+    "MAX_NQ",
     "MAX_ROBOT_NAME",
     "U32_MAX",
     "U63_MAX",
@@ -74,13 +85,14 @@ __all__ = [
 ]
 
 MAGIC = 0x4D46
-VERSION = 1
+VERSION = 2
 MAX_DATAGRAM_BYTES = 512
-"""Size cap of one datagram [bytes] (a STATE is about 230)."""
+"""Size cap of one datagram [bytes] (a STATE is about 230 with 6 joints, 430 with 12)."""
 MAX_ROBOT_NAME = 32
 U32_MAX = 2**32 - 1
 U63_MAX = 2**63 - 1
-_NQ = 6
+MAX_NQ = _MAX_NQ
+"""Largest joint count a datagram may carry."""
 
 
 class MsgType(IntEnum):
@@ -185,7 +197,7 @@ class Welcome:
 
 @dataclass(frozen=True, slots=True)
 class Setpoint:
-    """One joint position setpoint ``q`` [rad] (6,), sequence ``seq``, client time ``t`` [s]."""
+    """One joint position setpoint ``q`` [rad] (n,), sequence ``seq``, client time ``t`` [s]."""
 
     session: int
     seq: int
@@ -242,13 +254,15 @@ def encode_hello(nonce: int, robot: str = "") -> bytes:
 def encode_welcome(
     nonce: int, session: int, robot: str, period_s: float, q: Sequence[float] | np.ndarray
 ) -> bytes:
-    """WELCOME datagram; ``q`` (6,) [rad]."""
-    return msgpack.packb([MAGIC, VERSION, 2, nonce, session, robot, float(period_s), _floats(q)])  # type: ignore[no-any-return]
+    """WELCOME datagram; ``q`` (n,) [rad] (n = the controller's joint count)."""
+    return msgpack.packb(  # type: ignore[no-any-return]
+        [MAGIC, VERSION, 2, len(q), nonce, session, robot, float(period_s), _floats(q)]
+    )
 
 
 def encode_setpoint(session: int, seq: int, t: float, q: Sequence[float] | np.ndarray) -> bytes:
-    """SETPOINT datagram; ``q`` (6,) [rad] (a float64 array is cheapest)."""
-    return msgpack.packb([MAGIC, VERSION, 3, session, seq, float(t), _floats(q)])  # type: ignore[no-any-return]
+    """SETPOINT datagram; ``q`` (n,) [rad] (a float64 array is cheapest)."""
+    return msgpack.packb([MAGIC, VERSION, 3, len(q), session, seq, float(t), _floats(q)])  # type: ignore[no-any-return]
 
 
 def encode_reset(session: int) -> bytes:
@@ -273,10 +287,10 @@ def encode_state(
     faults: int,
     counters: Sequence[int],
 ) -> bytes:
-    """STATE datagram; ``counters`` in :data:`COUNTER_NAMES` order."""
+    """STATE datagram; ``q``, ``dq`` (n,); ``counters`` in :data:`COUNTER_NAMES` order."""
     return msgpack.packb(  # type: ignore[no-any-return]
         [
-            MAGIC, VERSION, 6, session, seq, seq_ack, rejected_seq, float(t),
+            MAGIC, VERSION, 6, len(q), session, seq, seq_ack, rejected_seq, float(t),
             _floats(q), _floats(dq), int(status), int(faults), list(counters),
         ]
     )  # fmt: skip
@@ -305,7 +319,7 @@ def encode(msg: Datagram) -> bytes:
 
 # --------------------------------------------------------------------------- decoding
 
-_ARITY: tuple[int, ...] = (0, 5, 8, 7, 4, 4, 13)  # by MsgType value
+_ARITY: tuple[int, ...] = (0, 5, 9, 8, 4, 4, 14)  # by MsgType value
 _KIND: tuple[str, ...] = ("", "Hello", "Welcome", "Setpoint", "Reset", "Bye", "State")
 _GENERIC = "controller datagram"
 _UNPACK_LIMITS: dict[str, Any] = {
@@ -314,7 +328,7 @@ _UNPACK_LIMITS: dict[str, Any] = {
     "strict_map_key": True,
     "max_str_len": MAX_ROBOT_NAME * 4,
     "max_bin_len": 0,
-    "max_array_len": 16,
+    "max_array_len": 16,  # >= the longest datagram (14) and MAX_NQ
     "max_map_len": 0,
     "max_ext_len": 0,
 }
@@ -341,26 +355,38 @@ def _float(kind: str, field: str, v: Any) -> float:
     return f
 
 
-def _vec(kind: str, field: str, v: Any) -> tuple[float, ...]:
-    # fast path: a list of 6 finite floats (x - x is 0.0 exactly for finite x, NaN otherwise)
-    if type(v) is list and len(v) == _NQ:
-        a, b, c, d, e, f = v
-        if (
-            type(a) is float and type(b) is float and type(c) is float
-            and type(d) is float and type(e) is float and type(f) is float
-            and (a - a) + (b - b) + (c - c) + (d - d) + (e - e) + (f - f) == 0.0
-        ):  # fmt: skip
-            return (a, b, c, d, e, f)
-    return _vec_checked(kind, field, v)
+def _vec(kind: str, field: str, v: Any, n: int) -> tuple[float, ...]:
+    # fast path: a list of n finite floats (x - x is 0.0 exactly for finite x, NaN otherwise)
+    if type(v) is list and len(v) == n:
+        if n == 6:
+            a, b, c, d, e, f = v
+            if (
+                type(a) is float and type(b) is float and type(c) is float
+                and type(d) is float and type(e) is float and type(f) is float
+                and (a - a) + (b - b) + (c - c) + (d - d) + (e - e) + (f - f) == 0.0
+            ):  # fmt: skip
+                return (a, b, c, d, e, f)
+        else:
+            s = 0.0
+            for x in v:
+                if type(x) is not float:
+                    break
+                s += x - x
+            else:
+                if s == 0.0:
+                    return tuple(v)
+    return _vec_checked(kind, field, v, n)
 
 
-def _vec_checked(kind: str, field: str, v: Any) -> tuple[float, ...]:
+def _vec_checked(kind: str, field: str, v: Any, n: int) -> tuple[float, ...]:
     if type(v) is not list:
         raise ProtocolError(
-            kind, f"field '{field}' must be an array of {_NQ} numbers, got {type(v).__name__}"
+            kind, f"field '{field}' must be an array of {n} numbers, got {type(v).__name__}"
         )
-    if len(v) != _NQ:
-        raise ProtocolError(kind, f"field '{field}' must have {_NQ} elements, got {len(v)}")
+    if len(v) != n:
+        raise ProtocolError(
+            kind, f"field '{field}' must have {n} elements (the datagram's n), got {len(v)}"
+        )
     out = []
     for i, x in enumerate(v):
         tx = type(x)
@@ -376,6 +402,14 @@ def _vec_checked(kind: str, field: str, v: Any) -> tuple[float, ...]:
     return tuple(out)
 
 
+def _nq(kind: str, v: Any, expected: int | None) -> int:
+    if type(v) is not int or not 1 <= v <= MAX_NQ:
+        raise ProtocolError(kind, f"field 'n' (joint count) = {v!r} is outside [1, {MAX_NQ}]")
+    if expected is not None and v != expected:
+        raise ProtocolError(kind, f"carries {v} joints, this robot has {expected}")
+    return v
+
+
 def _str(kind: str, field: str, v: Any) -> str:
     if type(v) is not str:
         raise ProtocolError(kind, f"field '{field}' must be a string, got {type(v).__name__}")
@@ -384,8 +418,14 @@ def _str(kind: str, field: str, v: Any) -> str:
     return v
 
 
-def decode(data: bytes | bytearray | memoryview) -> Datagram:
+def decode(data: bytes | bytearray | memoryview, nq: int | None = None) -> Datagram:
     """Decode and validate one controller datagram.
+
+    Args:
+        data: the datagram.
+        nq: the receiver's joint count; a datagram with joint vectors of another count is
+            refused. None accepts any count in [1, MAX_NQ] (the vectors must match the
+            datagram's own ``n``).
 
     Raises:
         ProtocolError: for anything that is not a valid datagram of this layout
@@ -422,16 +462,22 @@ def decode(data: bytes | bytearray | memoryview) -> Datagram:
         raise ProtocolError(kind, f"expected {_ARITY[tag]} array elements, got {len(obj)}")
 
     if tag == 3:  # SETPOINT
-        session, seq, t = obj[3], obj[4], obj[5]
+        n = obj[3]
+        if type(n) is not int or n != nq:
+            n = _nq(kind, n, nq)
+        session, seq, t = obj[4], obj[5], obj[6]
         if type(session) is not int or not 0 <= session <= U32_MAX:
             _int(kind, "session", session, 0, U32_MAX)
         if type(seq) is not int or not 0 <= seq <= U63_MAX:
             _int(kind, "seq", seq, 0, U63_MAX)
         if type(t) is not float or t - t != 0.0:
             t = _float(kind, "t", t)
-        return Setpoint(session, seq, t, _vec(kind, "q", obj[6]))
+        return Setpoint(session, seq, t, _vec(kind, "q", obj[7], n))
     if tag == 6:  # STATE
-        c = obj[12]
+        n = obj[3]
+        if type(n) is not int or n != nq:
+            n = _nq(kind, n, nq)
+        c = obj[13]
         if type(c) is not list or len(c) != _N_COUNTERS:
             raise ProtocolError(
                 kind, f"field 'counters' must be an array of {_N_COUNTERS} integers"
@@ -439,13 +485,13 @@ def decode(data: bytes | bytearray | memoryview) -> Datagram:
         for i, x in enumerate(c):
             if type(x) is not int or not 0 <= x <= U63_MAX:
                 _int(kind, f"counters.{COUNTER_NAMES[i]}", x, 0, U63_MAX)  # raises
-        status = obj[10]
-        faults = obj[11]
+        status = obj[11]
+        faults = obj[12]
         if type(status) is not int or not 0 <= status < len(_STATUS):
             raise ProtocolError(kind, f"field 'status' = {status!r} is not a ControllerStatus")
         if type(faults) is not int or not 0 <= faults <= _FAULT_MASK:
             raise ProtocolError(kind, f"field 'faults' = {faults!r} has unknown bits or type")
-        session, seq, seq_ack, rej, t = obj[3], obj[4], obj[5], obj[6], obj[7]
+        session, seq, seq_ack, rej, t = obj[4], obj[5], obj[6], obj[7], obj[8]
         if type(session) is not int or not 0 <= session <= U32_MAX:
             _int(kind, "session", session, 0, U32_MAX)
         if type(seq) is not int or not 0 <= seq <= U63_MAX:
@@ -462,8 +508,8 @@ def decode(data: bytes | bytearray | memoryview) -> Datagram:
             seq_ack,
             rej,
             t,
-            _vec(kind, "q", obj[8]),
-            _vec(kind, "dq", obj[9]),
+            _vec(kind, "q", obj[9], n),
+            _vec(kind, "dq", obj[10], n),
             _STATUS[status],
             _FAULTS[faults],
             ControllerCounters._make(c),
@@ -471,15 +517,16 @@ def decode(data: bytes | bytearray | memoryview) -> Datagram:
     if tag == 1:  # HELLO
         return Hello(_int(kind, "nonce", obj[3], 0, U32_MAX), _str(kind, "robot", obj[4]))
     if tag == 2:  # WELCOME
-        period = _float(kind, "period_s", obj[6])
+        n = _nq(kind, obj[3], nq)
+        period = _float(kind, "period_s", obj[7])
         if period <= 0.0:
             raise ProtocolError(kind, f"field 'period_s' must be > 0, got {period}")
         return Welcome(
-            _int(kind, "nonce", obj[3], 0, U32_MAX),
-            _int(kind, "session", obj[4], 1, U32_MAX),
-            _str(kind, "robot", obj[5]),
+            _int(kind, "nonce", obj[4], 0, U32_MAX),
+            _int(kind, "session", obj[5], 1, U32_MAX),
+            _str(kind, "robot", obj[6]),
             period,
-            _vec(kind, "q", obj[7]),
+            _vec(kind, "q", obj[8], n),
         )
     if tag == 4:  # RESET
         return Reset(_int(kind, "session", obj[3], 0, U32_MAX))

@@ -11,7 +11,7 @@ Wire format
 -----------
 One MessagePack *map* per message::
 
-    {"_type": "PlanMsg", "_v": 1, "robot": "r1", "seq": 7, ..., "path": [[m, 6], <bin>]}
+    {"_type": "PlanMsg", "_v": 1, "robot": "r1", "seq": 7, ..., "path": [[m, nq], <bin>]}
 
 * ``_type`` names the schema, ``_v`` is :data:`WIRE_VERSION` (a mismatch is an error).
 * Strings are UTF-8 ``str``; ``bytes`` are ``bin``; enums travel as their string value.
@@ -52,6 +52,7 @@ from numpy.typing import NDArray
 
 from multiflex_core.errors import JobSpecError, MultiflexError, ProtocolError
 from multiflex_core.protocol.keys import is_valid_name
+from multiflex_core.robot_description import MAX_NQ as _MAX_NQ
 
 __all__ = [
     "MAX_FREE_NODES",
@@ -59,7 +60,7 @@ __all__ = [
     "MAX_NESTING",
     "MAX_PATH_WAYPOINTS",
     "MESSAGE_TYPES",
-    "NQ",
+    "MAX_NQ",
     "WIRE_VERSION",
     "EventKind",
     "JobAccepted",
@@ -81,8 +82,8 @@ __all__ = [
 ]
 
 WIRE_VERSION = 1
-NQ = 6
-"""Joints per robot."""
+MAX_NQ = _MAX_NQ
+"""Most joints per robot (each robot has its own ``nq``; a message carries its robot's)."""
 MAX_MESSAGE_BYTES = 4 * 1024 * 1024
 MAX_PATH_WAYPOINTS = 65536
 MAX_NESTING = 16
@@ -516,7 +517,7 @@ class PlanMsg(Message):
         subtask_index: index of the sub-task within its task (-1 for a plan outside a
             task: a retreat to the parking configuration).
         subtask: :class:`SubtaskType`.
-        path: waypoints (m, 6) [rad], m ≥ 1, incl. start and goal for RM/NRM; the
+        path: waypoints (m, nq) [rad], m ≥ 1, incl. start and goal for RM/NRM; the
             hold pose for Idle / NMA. Joint limits are checked by the receiver.
         speed_scale: fraction of the joint velocity limits, in (0, 1].
         duration_s: Idle / NMA duration [s]; for RM / NRM a minimum duration (0: as
@@ -554,7 +555,10 @@ class PlanMsg(Message):
         _v_str(t, "task_id", self.task_id, MAX_ID_LEN)
         self._set("subtask_index", _v_int(t, "subtask_index", self.subtask_index, -1, 2**31 - 1))
         self._set("subtask", _v_enum(t, "subtask", self.subtask, SubtaskType))
-        self._set("path", _v_array(t, "path", self.path, (None, NQ), MAX_PATH_WAYPOINTS))
+        path = _v_array(t, "path", self.path, (None, None), MAX_PATH_WAYPOINTS)
+        if not 1 <= path.shape[1] <= MAX_NQ:
+            raise _fail(t, "path", f"{path.shape[1]} joints is outside [1, {MAX_NQ}]")
+        self._set("path", path)
         self._set(
             "speed_scale", _v_float(t, "speed_scale", self.speed_scale, 0.0, 1.0, lo_open=True)
         )
@@ -578,8 +582,8 @@ class RobotStateMsg(Message):
     Attributes:
         robot: the robot.
         t: sender's monotonic time [s].
-        q: measured joints (6,) [rad].
-        dq: measured joint velocities (6,) [rad/s].
+        q: measured joints (nq,) [rad].
+        dq: measured joint velocities (nq,) [rad/s].
         plan_seq: ``seq`` of the plan being executed (0: none yet).
         progress: sub-task progress in [0, 1].
         status: :class:`RobotStatus`.
@@ -601,8 +605,9 @@ class RobotStateMsg(Message):
         m = "RobotStateMsg"
         _v_name(m, "robot", self.robot)
         self._set("t", _v_float(m, "t", self.t))
-        self._set("q", _v_array(m, "q", self.q, (NQ,), 0))
-        self._set("dq", _v_array(m, "dq", self.dq, (NQ,), 0))
+        q = _v_array(m, "q", self.q, (None,), MAX_NQ)  # 1..MAX_NQ joints
+        self._set("q", q)
+        self._set("dq", _v_array(m, "dq", self.dq, q.shape, 0))  # as many as q
         self._set("plan_seq", _v_int(m, "plan_seq", self.plan_seq, 0))
         self._set("progress", _v_float(m, "progress", self.progress, 0.0, 1.0))
         self._set("status", _v_enum(m, "status", self.status, RobotStatus))

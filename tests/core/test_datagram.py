@@ -26,28 +26,40 @@ from multiflex_core.protocol.datagram import (
 u32 = st.integers(0, dg.U32_MAX)
 u63 = st.integers(0, dg.U63_MAX)
 fin = st.floats(allow_nan=False, allow_infinity=False)
-vec6 = st.tuples(fin, fin, fin, fin, fin, fin)
+nqs = st.integers(1, dg.MAX_NQ)  # joint counts (6: Viper 650, 7: Panda)
+
+
+def vec(n: int) -> st.SearchStrategy[tuple[float, ...]]:
+    return st.lists(fin, min_size=n, max_size=n).map(tuple)
+
+
 name = st.text(max_size=dg.MAX_ROBOT_NAME)
 
-setpoints = st.builds(dg.Setpoint, u32, u63, fin, vec6)
+setpoints = nqs.flatmap(lambda n: st.builds(dg.Setpoint, u32, u63, fin, vec(n)))
 hellos = st.builds(dg.Hello, u32, name)
-welcomes = st.builds(dg.Welcome, u32, st.integers(1, dg.U32_MAX), name, st.floats(1e-6, 10.0), vec6)
+welcomes = nqs.flatmap(
+    lambda n: st.builds(
+        dg.Welcome, u32, st.integers(1, dg.U32_MAX), name, st.floats(1e-6, 10.0), vec(n)
+    )
+)
 resets = st.builds(dg.Reset, u32)
 byes = st.builds(dg.Bye, u32)
-states = st.builds(
-    dg.State,
-    u32,
-    u63,
-    u63,
-    u63,
-    fin,
-    vec6,
-    vec6,
-    st.sampled_from(list(ControllerStatus)),
-    st.integers(0, 31).map(Fault),
-    st.lists(u63, min_size=len(COUNTER_NAMES), max_size=len(COUNTER_NAMES)).map(
-        ControllerCounters._make
-    ),
+states = nqs.flatmap(
+    lambda n: st.builds(
+        dg.State,
+        u32,
+        u63,
+        u63,
+        u63,
+        fin,
+        vec(n),
+        vec(n),
+        st.sampled_from(list(ControllerStatus)),
+        st.integers(0, 31).map(Fault),
+        st.lists(u63, min_size=len(COUNTER_NAMES), max_size=len(COUNTER_NAMES)).map(
+            ControllerCounters._make
+        ),
+    )
 )
 any_message = st.one_of(setpoints, hellos, welcomes, resets, byes, states)
 
@@ -77,8 +89,31 @@ def test_setpoint_from_numpy_and_typed_fields() -> None:
     assert sp == dg.Setpoint(7, 42, 1.25, tuple(q.tolist()))
     assert all(type(x) is float for x in sp.q)
     # integers in a joint vector are accepted and become floats (a foreign encoder may send them)
-    sp2 = dg.decode(msgpack.packb([MAGIC, VERSION, 3, 1, 2, 3, [0, 1, 2, 3, 4, 5]]))
+    sp2 = dg.decode(msgpack.packb([MAGIC, VERSION, 3, 6, 1, 2, 3, [0, 1, 2, 3, 4, 5]]))
     assert sp2.q == (0.0, 1.0, 2.0, 3.0, 4.0, 5.0) and sp2.t == 3.0
+
+
+def test_joint_count_is_carried_and_checked() -> None:
+    """A 7-axis setpoint round-trips; a receiver of another joint count refuses it clearly."""
+    q7 = np.linspace(-0.3, 0.3, 7)
+    data = dg.encode_setpoint(3, 11, 0.5, q7)
+    assert msgpack.unpackb(data)[3] == 7  # n right after the type
+    sp = dg.decode(data, nq=7)
+    assert isinstance(sp, dg.Setpoint) and sp.q == tuple(q7.tolist())
+    assert dg.decode(data) == sp  # no expectation: any valid n
+    with pytest.raises(ProtocolError, match="carries 7 joints, this robot has 6"):
+        dg.decode(data, nq=6)
+    st6 = dg.encode_state(1, 2, 2, 0, 1.0, np.zeros(6), np.zeros(6), 1, 0, [0] * 10)
+    with pytest.raises(ProtocolError, match="carries 6 joints, this robot has 7"):
+        dg.decode(st6, nq=7)
+    w = dg.encode_welcome(5, 9, "panda", 0.004, q7)
+    assert dg.decode(w, nq=7).q == tuple(q7.tolist())  # type: ignore[union-attr]
+    with pytest.raises(ProtocolError, match="carries 7 joints"):
+        dg.decode(w, nq=6)
+    # the largest joint count fits the size cap
+    qmax = np.full(dg.MAX_NQ, 1.0e300)
+    big = dg.encode_state(1, 2, 2, 0, 1.0, qmax, qmax, 1, 0, [dg.U63_MAX] * 10)
+    assert len(big) <= MAX_DATAGRAM_BYTES and dg.decode(big, nq=dg.MAX_NQ).q == tuple(qmax)
 
 
 def test_state_enums_and_counters() -> None:
@@ -175,7 +210,7 @@ def test_wrong_field_types_and_values_are_rejected(
     if type(original) is list and data.draw(st.booleans()):
         j = data.draw(st.integers(0, len(original) - 1))
         original[j] = bad
-        if isinstance(msg, dg.State) and i == 12 and type(bad) is int and 0 <= bad <= dg.U63_MAX:
+        if isinstance(msg, dg.State) and i == 13 and type(bad) is int and 0 <= bad <= dg.U63_MAX:
             return  # still a valid counter
     else:
         arr[i] = bad
@@ -191,9 +226,13 @@ def test_wrong_field_types_and_values_are_rejected(
 def test_non_finite_values_are_rejected(value: float) -> None:
     q = [0.0] * 6
     q[3] = value
-    err = expect_protocol_error(msgpack.packb([MAGIC, VERSION, 3, 1, 1, 0.0, q]))
+    err = expect_protocol_error(msgpack.packb([MAGIC, VERSION, 3, 6, 1, 1, 0.0, q]))
     assert "q[3]" in str(err) and "finite" in str(err)
-    err = expect_protocol_error(msgpack.packb([MAGIC, VERSION, 3, 1, 1, value, [0.0] * 6]))
+    q7 = [0.0] * 7
+    q7[6] = value
+    err = expect_protocol_error(msgpack.packb([MAGIC, VERSION, 3, 7, 1, 1, 0.0, q7]))
+    assert "q[6]" in str(err) and "finite" in str(err)
+    err = expect_protocol_error(msgpack.packb([MAGIC, VERSION, 3, 6, 1, 1, value, [0.0] * 6]))
     assert "'t'" in str(err)
     s = msgpack.unpackb(dg.encode_state(1, 1, 1, 0, 0.0, [0.0] * 6, q, 1, 0, [0] * 10))
     expect_protocol_error(msgpack.packb(s))
@@ -205,7 +244,7 @@ def test_non_finite_values_are_rejected(value: float) -> None:
         (b"", "empty"),
         (b"\x00" * (MAX_DATAGRAM_BYTES + 1), "cap"),
         (b"\x91" * 400 + b"\x00", "controller datagram"),  # deep nesting
-        (msgpack.packb([MAGIC, VERSION, 3, 1, 1, 0.0, [[[[[[[0.0]]]]]]] * 6]), "q[0]"),
+        (msgpack.packb([MAGIC, VERSION, 3, 6, 1, 1, 0.0, [[[[[[[0.0]]]]]]] * 6]), "q[0]"),
         (msgpack.packb(list(range(100))), "MessagePack"),  # array too long
         (msgpack.packb({"seq": 1}), "MessagePack"),  # maps are not part of the layout
         (msgpack.packb("x" * 300), "MessagePack"),  # string too long
@@ -213,27 +252,36 @@ def test_non_finite_values_are_rejected(value: float) -> None:
         (msgpack.packb(msgpack.ExtType(1, b"ab")), "MessagePack"),
         (msgpack.packb(3), "top level"),
         (msgpack.packb([MAGIC, VERSION]), "too short"),
-        (msgpack.packb([1234, VERSION, 3, 1, 1, 0.0, [0.0] * 6]), "magic"),
-        (msgpack.packb([float(MAGIC), VERSION, 3, 1, 1, 0.0, [0.0] * 6]), "magic"),
-        (msgpack.packb([MAGIC, 2, 3, 1, 1, 0.0, [0.0] * 6]), "version"),
+        (msgpack.packb([1234, VERSION, 3, 6, 1, 1, 0.0, [0.0] * 6]), "magic"),
+        (msgpack.packb([float(MAGIC), VERSION, 3, 6, 1, 1, 0.0, [0.0] * 6]), "magic"),
+        (msgpack.packb([MAGIC, 1, 3, 1, 1, 0.0, [0.0] * 6]), "version"),  # version 1: no n
+        (msgpack.packb([MAGIC, 3, 3, 6, 1, 1, 0.0, [0.0] * 6]), "version"),
         (msgpack.packb([MAGIC, VERSION, 9, 1]), "unknown datagram type"),
         (msgpack.packb([MAGIC, VERSION, True, 1, "r1"]), "unknown datagram type"),
-        (msgpack.packb([MAGIC, VERSION, 3, 1, 1, 0.0, [0.0] * 6, 7]), "8"),
-        (msgpack.packb([MAGIC, VERSION, 3, 1, 1, 0.0, [0.0] * 5]), "6 elements"),
-        (msgpack.packb([MAGIC, VERSION, 3, 1, 1, 0.0, [0.0] * 7]), "6 elements"),
-        (msgpack.packb([MAGIC, VERSION, 3, 2**32, 1, 0.0, [0.0] * 6]), "session"),
-        (msgpack.packb([MAGIC, VERSION, 3, 1, -1, 0.0, [0.0] * 6]), "seq"),
-        (msgpack.packb([MAGIC, VERSION, 3, 1, True, 0.0, [0.0] * 6]), "seq"),
-        (msgpack.packb([MAGIC, VERSION, 3, 1, 1.0, 0.0, [0.0] * 6]), "seq"),
-        (msgpack.packb([MAGIC, VERSION, 3, 1, 1, "now", [0.0] * 6]), "'t'"),
+        (msgpack.packb([MAGIC, VERSION, 3, 6, 1, 1, 0.0, [0.0] * 6, 7]), "8"),
+        (msgpack.packb([MAGIC, VERSION, 3, 1, 1, 0.0, [0.0] * 6]), "8"),  # the v1 layout
+        (msgpack.packb([MAGIC, VERSION, 3, 6, 1, 1, 0.0, [0.0] * 5]), "6 elements"),
+        (msgpack.packb([MAGIC, VERSION, 3, 6, 1, 1, 0.0, [0.0] * 7]), "6 elements"),
+        (msgpack.packb([MAGIC, VERSION, 3, 7, 1, 1, 0.0, [0.0] * 6]), "7 elements"),
+        (msgpack.packb([MAGIC, VERSION, 3, 0, 1, 1, 0.0, []]), "joint count"),
+        (msgpack.packb([MAGIC, VERSION, 3, 13, 1, 1, 0.0, [0.0] * 13]), "joint count"),
+        (msgpack.packb([MAGIC, VERSION, 3, 6.0, 1, 1, 0.0, [0.0] * 6]), "joint count"),
+        (msgpack.packb([MAGIC, VERSION, 3, True, 1, 1, 0.0, [0.0]]), "joint count"),
+        (msgpack.packb([MAGIC, VERSION, 3, 6, 2**32, 1, 0.0, [0.0] * 6]), "session"),
+        (msgpack.packb([MAGIC, VERSION, 3, 6, 1, -1, 0.0, [0.0] * 6]), "seq"),
+        (msgpack.packb([MAGIC, VERSION, 3, 6, 1, True, 0.0, [0.0] * 6]), "seq"),
+        (msgpack.packb([MAGIC, VERSION, 3, 6, 1, 1.0, 0.0, [0.0] * 6]), "seq"),
+        (msgpack.packb([MAGIC, VERSION, 3, 6, 1, 1, "now", [0.0] * 6]), "'t'"),
         (msgpack.packb([MAGIC, VERSION, 1, 1, "r" * 33]), "longer"),
         (msgpack.packb([MAGIC, VERSION, 1, 1, 5]), "string"),
-        (msgpack.packb([MAGIC, VERSION, 2, 1, 0, "r1", 0.004, [0.0] * 6]), "session"),
-        (msgpack.packb([MAGIC, VERSION, 2, 1, 1, "r1", 0.0, [0.0] * 6]), "period_s"),
-        (msgpack.packb([MAGIC, VERSION, 6] + [1] * 4 + [0.0] + [[0.0] * 6] * 2 + [7, 0, [0] * 10]), "status"),
-        (msgpack.packb([MAGIC, VERSION, 6] + [1] * 4 + [0.0] + [[0.0] * 6] * 2 + [1, 64, [0] * 10]), "faults"),
-        (msgpack.packb([MAGIC, VERSION, 6] + [1] * 4 + [0.0] + [[0.0] * 6] * 2 + [1, 0, [0] * 9]), "counters"),
-        (msgpack.packb([MAGIC, VERSION, 6] + [1] * 4 + [0.0] + [[0.0] * 6] * 2 + [1, 0, [-1] * 10]), "counters.received"),
+        (msgpack.packb([MAGIC, VERSION, 2, 6, 1, 0, "r1", 0.004, [0.0] * 6]), "session"),
+        (msgpack.packb([MAGIC, VERSION, 2, 6, 1, 1, "r1", 0.0, [0.0] * 6]), "period_s"),
+        (msgpack.packb([MAGIC, VERSION, 2, 7, 1, 1, "r1", 0.004, [0.0] * 6]), "7 elements"),
+        (msgpack.packb([MAGIC, VERSION, 6, 6] + [1] * 4 + [0.0] + [[0.0] * 6] * 2 + [7, 0, [0] * 10]), "status"),
+        (msgpack.packb([MAGIC, VERSION, 6, 6] + [1] * 4 + [0.0] + [[0.0] * 6] * 2 + [1, 64, [0] * 10]), "faults"),
+        (msgpack.packb([MAGIC, VERSION, 6, 6] + [1] * 4 + [0.0] + [[0.0] * 6] * 2 + [1, 0, [0] * 9]), "counters"),
+        (msgpack.packb([MAGIC, VERSION, 6, 6] + [1] * 4 + [0.0] + [[0.0] * 6] * 2 + [1, 0, [-1] * 10]), "counters.received"),
+        (msgpack.packb([MAGIC, VERSION, 6, 7] + [1] * 4 + [0.0] + [[0.0] * 7, [0.0] * 6] + [1, 0, [0] * 10]), "'dq' must have 7"),
     ],
 )  # fmt: skip
 def test_specific_malformed_inputs(data: bytes, fragment: str) -> None:

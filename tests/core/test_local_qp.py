@@ -398,7 +398,12 @@ def test_config_validation() -> None:
     with pytest.raises(ConfigError):
         LocalQPConfig(d_eq=0.2, d_react=0.1)
     with pytest.raises(ConfigError):
-        LocalQPConfig(kp=(1.0, 2.0))
+        LocalQPConfig(kp=np.ones(13))  # more values than any robot has joints
+    # per-joint gains are checked against the robot's joint count where it is known
+    with pytest.raises(ConfigError, match="kp must be a scalar or 6 values"):
+        LocalQP(LocalQPConfig(kp=(1.0, 2.0)), Q_MIN, Q_MAX, DQ_MAX, DDQ_MAX)
+    with pytest.raises(ConfigError, match="kd must be a scalar or 6 values"):
+        LocalQP(LocalQPConfig(kd=np.full(7, 100.0)), Q_MIN, Q_MAX, DQ_MAX, DDQ_MAX)
     with pytest.raises(ConfigError):
         LocalQPConfig(period_s=0.0)
     with pytest.raises(ConfigError):

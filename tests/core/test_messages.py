@@ -154,7 +154,9 @@ def test_job_rejected_from_error_keeps_task_and_field() -> None:
 @pytest.mark.parametrize(
     "build",
     [
-        lambda: m.PlanMsg("r1", 1, "j", "t", 0, "RM", np.zeros((3, 5))),  # wrong width
+        lambda: m.PlanMsg("r1", 1, "j", "t", 0, "RM", np.zeros((3, 13))),  # wider than MAX_NQ
+        lambda: m.PlanMsg("r1", 1, "j", "t", 0, "RM", np.zeros((3, 0))),  # no joints
+        lambda: m.PlanMsg("r1", 1, "j", "t", 0, "RM", np.zeros(6)),  # not (m, nq)
         lambda: m.PlanMsg("r1", 1, "j", "t", 0, "RM", np.zeros((0, 6))),  # no waypoint
         lambda: m.PlanMsg("r1", 1, "j", "t", 0, "RM", np.full((2, 6), np.nan)),
         lambda: m.PlanMsg("r1", 1, "j", "t", 0, "RM", np.zeros((2, 6)), speed_scale=0.0),
@@ -165,7 +167,9 @@ def test_job_rejected_from_error_keeps_task_and_field() -> None:
         lambda: m.PlanMsg("r1", 1, "j*", "t", 0, "RM", np.zeros((2, 6))),
         lambda: m.PlanMsg("r1", 1, "j", "t", 0, "XX", np.zeros((2, 6))),
         lambda: m.PlanMsg("r1", 1, "j", "t", 0, "RM", np.zeros((2, 6)), duration_s=math.inf),
-        lambda: m.RobotStateMsg("r1", 0.0, np.zeros(5), np.zeros(6)),
+        lambda: m.RobotStateMsg("r1", 0.0, np.zeros(5), np.zeros(6)),  # q and dq disagree
+        lambda: m.RobotStateMsg("r1", 0.0, np.zeros(7), np.zeros(6)),
+        lambda: m.RobotStateMsg("r1", 0.0, np.zeros(13), np.zeros(13)),  # beyond MAX_NQ
         lambda: m.RobotStateMsg("r1", math.nan, np.zeros(6), np.zeros(6)),
         lambda: m.RobotStateMsg("r1", 0.0, np.zeros(6), [0, 0, 0, 0, 0, math.inf]),
         lambda: m.RobotStateMsg("r1", 0.0, np.zeros(6), "abcdef"),
@@ -190,9 +194,12 @@ def test_invalid_construction_raises_protocol_error(build) -> None:
 
 def test_error_names_message_and_field() -> None:
     with pytest.raises(ProtocolError) as info:
-        m.PlanMsg("r1", 1, "j", "t", 0, "RM", np.zeros((3, 5)))
+        m.PlanMsg("r1", 1, "j", "t", 0, "RM", np.zeros((3, 13)))
     assert info.value.message_type == "PlanMsg"
-    assert "path" in str(info.value) and "(m, 6)" in str(info.value)
+    assert "path" in str(info.value) and "13 joints" in str(info.value)
+    with pytest.raises(ProtocolError) as info:
+        m.PlanMsg("r1", 1, "j", "t", 0, "RM", np.zeros(6))
+    assert "path" in str(info.value) and "shape (6,)" in str(info.value)
 
 
 def test_free_map_nesting_is_capped() -> None:
@@ -496,3 +503,16 @@ def test_name_validation_never_lets_separators_through(name: str) -> None:
     if keys.is_valid_name(name):
         assert not any(c in name for c in "/*$?#@ \t\n")
         assert keys.parse_key(keys.robot_state("c", name)).name == name
+
+
+def test_seven_joint_messages_round_trip() -> None:
+    """A message carries its robot's joint count (a Panda: 7); the receiver checks it."""
+    path = np.linspace(0.0, 1.0, 21).reshape(3, 7)
+    plan = m.PlanMsg("panda", 3, "j", "t", 0, "RM", path)
+    back = m.decode(plan.encode())
+    assert isinstance(back, m.PlanMsg) and back.path.shape == (3, 7)
+    np.testing.assert_array_equal(back.path, path)
+    s = m.RobotStateMsg("panda", 1.0, np.arange(7.0), np.zeros(7))
+    s2 = m.decode(s.encode())
+    assert isinstance(s2, m.RobotStateMsg) and s2.q.shape == (7,)
+    np.testing.assert_array_equal(s2.q, np.arange(7.0))

@@ -39,8 +39,10 @@ def test_params_validate_and_are_read_only() -> None:
     assert p.q_min.flags.writeable is False
     with pytest.raises(ValueError):
         p.q_min[0] = 0.0
-    with pytest.raises(ConfigError, match="6 values"):
-        PlantParams(Q_MIN[:5], Q_MAX, DQ_MAX, DDQ_MAX)
+    with pytest.raises(ConfigError, match=r"q_max: expected 5 values \(as q_min\)"):
+        PlantParams(Q_MIN[:5], Q_MAX, DQ_MAX, DDQ_MAX)  # the arrays disagree on nq
+    with pytest.raises(ConfigError, match="1..12 values"):
+        PlantParams(np.zeros(13), np.ones(13), np.ones(13), np.ones(13))
     with pytest.raises(ConfigError, match="q_min must be < q_max"):
         PlantParams(Q_MAX, Q_MIN, DQ_MAX, DDQ_MAX)
     with pytest.raises(ConfigError, match="velocity"):
@@ -238,8 +240,11 @@ def test_plant_state_helpers() -> None:
     c.q[0] = 9.0
     assert s.q[0] == 1.0 and s.is_at_rest()
     assert "PlantState" in repr(s)
+    assert PlantState([1, 2, 3]).dq.shape == (3,)  # nq comes from q
     with pytest.raises(ValueError):
-        PlantState([1, 2, 3])
+        PlantState([1, 2, 3], [0.0, 0.0])  # dq of another joint count
+    with pytest.raises(ValueError):
+        PlantState([])
 
 
 def test_step_cost_is_microseconds() -> None:
@@ -318,3 +323,21 @@ def test_catching_up_after_a_stall_never_passes_the_commands_stop(dt: float, sta
             # catching up must not pass it either
             assert q_max_seen <= q_stop + a * dt * dt, (v_peak, stall_at, q_max_seen - q_stop)
             np.testing.assert_allclose(s.q[J], q_stop, atol=1e-9)
+
+
+def test_seven_joint_plant_steps_within_its_limits() -> None:
+    """nq comes from the limits: a 7-axis plant (the Panda's figures) follows a ramp."""
+    q_max = np.array([2.8973, 1.7628, 2.8973, -0.0698, 2.8973, 3.7525, 2.8973])
+    q_min = np.array([-2.8973, -1.7628, -2.8973, -3.0718, -2.8973, -0.0175, -2.8973])
+    dq_max = np.array([2.175, 2.175, 2.175, 2.175, 2.61, 2.61, 2.61])
+    ddq_max = np.array([15.0, 7.5, 10.0, 12.5, 15.0, 20.0, 20.0])
+    p = PlantParams(q_min, q_max, dq_max, ddq_max, tau_s=0.0)
+    s = PlantState(0.5 * (q_min + q_max))
+    assert s.q.shape == (7,) and s.dq.shape == (7,)
+    goal = s.q + 0.3
+    for _ in range(2000):
+        v_prev = s.dq.copy()
+        step(s, goal, 0.004, p)
+        assert np.all(np.abs(s.dq) <= dq_max + 1e-12)
+        assert np.all(np.abs(s.dq - v_prev) <= ddq_max * 0.004 + 1e-9)
+    np.testing.assert_allclose(s.q, goal, atol=1e-9)

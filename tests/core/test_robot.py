@@ -544,7 +544,7 @@ def test_missing_file_and_bad_base(tmp_path: Path) -> None:
 
 def test_ik_kernel_chain_matches_pinocchio(robot_moved: RobotModel) -> None:
     """The IK iterates on a numba copy of the chain; it must be Pinocchio's model exactly."""
-    from multiflex_core.robot import _fk_chain
+    from multiflex_core.kinematics import fk_tool_kernel
 
     r = robot_moved
     rng = np.random.default_rng(11)
@@ -554,7 +554,7 @@ def test_ik_kernel_chain_matches_pinocchio(robot_moved: RobotModel) -> None:
     p = np.empty(3)
     for _ in range(50):
         q = rng.uniform(r.q_min, r.q_max)
-        _fk_chain(q, r._kin, Z, O, R, p)
+        fk_tool_kernel(q, r._ik.kin, Z, O, R, p)
         T = r.tool_pose(q)
         np.testing.assert_allclose(R, T[:3, :3], atol=1e-12)
         np.testing.assert_allclose(p, T[:3, 3], atol=1e-12)

@@ -297,9 +297,9 @@ def test_edge_cases_get_clear_errors() -> None:
         assert check_message(payload) == "error"
         assert check_datagram(payload[:4096]) == "error"
     assert check_datagram(DATAGRAMS[2] + b"\x00" * 600) == "error"  # > 512 bytes
-    nan_sp = msgpack.packb([dg.MAGIC, dg.VERSION, 3, 1, 1, 0.0, [math.nan, 0, 0, 0, 0, 0]])
+    nan_sp = msgpack.packb([dg.MAGIC, dg.VERSION, 3, 6, 1, 1, 0.0, [math.nan, 0, 0, 0, 0, 0]])
     inf_st = msgpack.unpackb(DATAGRAMS[5])
-    inf_st[8][2] = math.inf
+    inf_st[9][2] = math.inf  # q (after the joint count n)
     for p in (nan_sp, msgpack.packb(inf_st)):
         with pytest.raises(ProtocolError, match="finite"):
             dg.decode(p)
