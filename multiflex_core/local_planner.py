@@ -1086,12 +1086,13 @@ class LocalPlanner:
         """Joints of each robot."""
         self.nq_max = max(self.nq, default=0)
         """Width of the (R, nq_max) arrays (inputs, outputs, history)."""
-        # commanded state q[k]: (R, nq_max) storage; q[i] / dq[i] are robot i's (nq_i,) views
-        self._q2 = np.zeros((self.n, self.nq_max))
-        self._dq2 = np.zeros((self.n, self.nq_max))
-        # (modify them in place: ``lp.q[i] += ...``, ``lp.q[i][:] = ...``; never rebind them)
-        self.q = [self._q2[i, : self.nq[i]] for i in range(self.n)]
-        self.dq = [self._dq2[i, : self.nq[i]] for i in range(self.n)]
+        # commanded state q[k], (R, nq_max): robot i in its first nq_i columns (the rest is
+        # padding, kept at 0, when the cell mixes joint counts); _qv[i] / _dqv[i] are robot
+        # i's (nq_i,) views, which the per-robot code uses
+        self.q = np.zeros((self.n, self.nq_max))
+        self.dq = np.zeros((self.n, self.nq_max))
+        self._qv = [self.q[i, : self.nq[i]] for i in range(self.n)]
+        self._dqv = [self.dq[i, : self.nq[i]] for i in range(self.n)]
         n_static = int(statics.capsule_r.shape[0] + statics.box_half.shape[0])
         self._n_static = n_static
         self._static_active = np.ones(max(n_static, 1), dtype=bool)
@@ -1188,15 +1189,15 @@ class LocalPlanner:
         """
         r = self.robots[i]
         nq = self.nq[i]
-        self.q[i][:] = np.asarray(q)[:nq]  # (a row of an (R, nq_max) input is fine)
-        self.dq[i][:] = 0.0 if dq is None else np.clip(np.asarray(dq)[:nq], -r.dq_max, r.dq_max)
+        self._qv[i][:] = np.asarray(q)[:nq]  # (a row of an (R, nq_max) input is fine)
+        self._dqv[i][:] = 0.0 if dq is None else np.clip(np.asarray(dq)[:nq], -r.dq_max, r.dq_max)
         b = self._buf[i]
         b.plan = None
         b.phase = int(RobotPhase.HOLD)
         b.prev_ok_static = False
         b.prev2_ok_static = False
         b.prev_ok_rr = False
-        self._cmd_hist[i] = self._q2[i]
+        self._cmd_hist[i] = self.q[i]
         self.synced[i] = True
 
     def set_plan(
@@ -1225,12 +1226,12 @@ class LocalPlanner:
                 f"robot {self.names[i]!r} has {self.nq[i]} joints; a path of shape "
                 f"{path.shape} is not (m, {self.nq[i]})"
             )
-        wps = np.vstack([self.q[i][None, :], path[1:] if path.shape[0] > 1 else path])
+        wps = np.vstack([self._qv[i][None, :], path[1:] if path.shape[0] > 1 else path])
         cfg = self.cfg
         dq_lim = r.dq_max * cfg.traj_speed_scale
         traj = plan_lspb(
             wps, dq_lim, r.ddq_max * cfg.traj_accel_scale,
-            dq0=np.clip(self.dq[i], -dq_lim, dq_lim), speed_scale=speed_scale,
+            dq0=np.clip(self._dqv[i], -dq_lim, dq_lim), speed_scale=speed_scale,
         )  # fmt: skip
         b = self._buf[i]
         b.plan = ActivePlan(
@@ -1284,7 +1285,7 @@ class LocalPlanner:
             for i, r in enumerate(self.robots):
                 if not self.synced[i]:
                     self.resync(i, inp.q[i], inp.dq[i])
-                r.update(self.q[i])
+                r.update(self._qv[i])
                 self._caps[i][:] = r.capsules_cached()
             # following error: measured joints vs the nearest of the last commands (no allocation)
             np.subtract(self._cmd_hist, inp.q[:, None, :], out=self._dev_work)  # padding: 0 - 0
@@ -1300,7 +1301,7 @@ class LocalPlanner:
                 elif st > 0 and status == StepStatus.OK:
                     status = StepStatus.QP_FALLBACK
             k = self._hist_k = (self._hist_k + 1) % self._cmd_hist.shape[1]
-            self._cmd_hist[:, k, :] = self._q2
+            self._cmd_hist[:, k, :] = self.q
         except Exception:  # the one boundary: decelerate everything
             self.faults += 1
             status = StepStatus.FAULT
@@ -1311,12 +1312,12 @@ class LocalPlanner:
     def _decelerate(self, i: int, out: LocalPlannerOutput) -> None:
         r = self.robots[i]
         step = r.ddq_max * self.T
-        dq_next = self.dq[i] - np.clip(self.dq[i], -step, step)
-        self.q[i][:] += dq_next * self.T
-        np.clip(self.q[i], r.q_min, r.q_max, out=self.q[i])
-        self.dq[i][:] = dq_next
-        out.q_cmd[i] = self._q2[i]
-        out.dq_cmd[i] = self._dq2[i]
+        dq_next = self._dqv[i] - np.clip(self._dqv[i], -step, step)
+        self._qv[i][:] += dq_next * self.T
+        np.clip(self._qv[i], r.q_min, r.q_max, out=self._qv[i])
+        self._dqv[i][:] = dq_next
+        out.q_cmd[i] = self.q[i]
+        out.dq_cmd[i] = self.dq[i]
         out.phase[i] = int(RobotPhase.FAULT)
         out.qp_status[i] = int(QPStatus.FALLBACK_SOLVER)
         out.done_seq[i] = 0
@@ -1324,8 +1325,8 @@ class LocalPlanner:
     def _step_robot(self, i: int, t: float, out: LocalPlannerOutput) -> int:
         cfg = self.cfg
         b = self._buf[i]
-        q = self.q[i]
-        dq = self.dq[i]
+        q = self._qv[i]
+        dq = self._dqv[i]
         out.done_seq[i] = 0
         plan = b.plan
         now = self._now
@@ -1402,8 +1403,8 @@ class LocalPlanner:
         out.rows_active[i] = _rows_binding(n_rows, b.G, b.h, b.dq_next) if n_rows else 0
         q += b.dq_next * self.T
         dq[:] = b.dq_next
-        out.q_cmd[i] = self._q2[i]
-        out.dq_cmd[i] = self._dq2[i]
+        out.q_cmd[i] = self.q[i]
+        out.dq_cmd[i] = self.dq[i]
 
         # 4. completion
         out.no_progress_s[i] = 0.0
@@ -1472,10 +1473,10 @@ class LocalPlanner:
         T = self.T
         tau = (0.5 + cfg.barrier_latency_periods) * T
         a_fix = cfg.barrier_decel_mps2
-        v_i, acc_i = _speed_bounds(self._lever[i], self.dq[i], r.ddq_max)
+        v_i, acc_i = _speed_bounds(self._lever[i], self._dqv[i], r.ddq_max)
         # the joint-line stop of the static rows: time to stop every joint in proportion
         # (this period's, + T for what the next command can add), and the distance it covers
-        t_stop = _stop_time(self.dq[i], r.ddq_max) + T
+        t_stop = _stop_time(self._dqv[i], r.ddq_max) + T
         stop_s = tau + cfg.stop_extra_periods * T + 0.5 * t_stop
         for j in range(self.n):
             if j == i:
@@ -1483,7 +1484,7 @@ class LocalPlanner:
             D, PA, PB, NN = self._rr[(i, j)]
             rj = self.robots[j]
             self._pair_cc(caps, r.capsule_radius, self._caps[j], rj.capsule_radius, D, PA, PB, NN)
-            v_j, acc_j = _speed_bounds(self._lever[j], self.dq[j], rj.ddq_max)
+            v_j, acc_j = _speed_bounds(self._lever[j], self._dqv[j], rj.ddq_max)
             Dp = self._rr_prev[(i, j)]
             n, dm = _collect_pairs_barrier(
                 D, Dp, b.prev_ok_rr, Dp, False, 0.0, PA, PB, NN, b.active_moving, rj.capsule_active,
@@ -1520,7 +1521,7 @@ class LocalPlanner:
         # Jacobians at the robot's points; object velocity (and its own braking along d̂) at
         # the other robot's points
         r.point_jacobians(b.buf_cap[:n], b.buf_pa[:n], b.J[:n])
-        r.point_drift_accelerations(b.buf_cap[:n], b.buf_pa[:n], self.dq[i], b.drift[:n])
+        r.point_drift_accelerations(b.buf_cap[:n], b.buf_pa[:n], self._dqv[i], b.drift[:n])
         b.v_r[:n] = 0.0
         b.a_other[:n] = 0.0
         beta = cfg.barrier_brake_fraction
@@ -1534,20 +1535,20 @@ class LocalPlanner:
                 pj = self._buf[j].plan
                 a_scale = beta if (pj is None or pj.reactive) else 0.0  # does robot j brake too?
                 _scatter_vr_a(
-                    n, b.buf_src, j, self._g_J, self.dq[j], rj.ddq_max, b.buf_n, a_scale, a_fix,
+                    n, b.buf_src, j, self._g_J, self._dqv[j], rj.ddq_max, b.buf_n, a_scale, a_fix,
                     b.v_r, b.a_other,
                 )  # fmt: skip
         n = _assemble_barrier_rows(
-            n, b.buf_d, b.buf_n, b.buf_dr, b.buf_src, b.J, b.v_r, b.a_other, self.dq[i], r.ddq_max,
+            n, b.buf_d, b.buf_n, b.buf_dr, b.buf_src, b.J, b.v_r, b.a_other, self._dqv[i], r.ddq_max,
             cfg.alpha, cfg.d_eq, a_fix, beta, tau, T, b.drift, stop_s, t_stop, b.G, b.h,
         )  # fmt: skip
         if n == 0:
             return 0, dmin
         b.closing = _closing_speed(
-            n, b.buf_src, b.buf_d, b.G, self.dq[i], b.buf_n, b.v_r, cfg.d_eq, cfg.brake_decel_mps2
+            n, b.buf_src, b.buf_d, b.G, self._dqv[i], b.buf_n, b.v_r, cfg.d_eq, cfg.brake_decel_mps2
         )
         self.relaxed_rows += _relax_rows(
-            n, b.buf_src, b.G, b.h, self.q[i], self.dq[i], r.q_min, r.q_max, r.dq_max, r.ddq_max, T, 1e-6,
+            n, b.buf_src, b.G, b.h, self._qv[i], self._dqv[i], r.q_min, r.q_max, r.dq_max, r.ddq_max, T, 1e-6,
             cfg.escape_decel, b.relax_work,
         )  # fmt: skip
         return n, dmin
@@ -1598,7 +1599,7 @@ class LocalPlanner:
         try:
             self.cfg = dataclasses.replace(saved, d_react=1e3, d_react_static=1e3)
             for i, r in enumerate(self.robots):
-                r.update(self.q[i])
+                r.update(self._qv[i])
                 self._caps[i][:] = r.capsules_cached()
             for i in range(self.n):
                 n, _ = self._rows(i)
