@@ -658,3 +658,51 @@ def test_cpus_flag_keeps_the_emulator_off_the_loops_cpu() -> None:
     for bad in ("x,1", "999999", ""):
         assert "--cpus" in str(got[bad]), got[bad]
     assert sorted(os.sched_getaffinity(0)) == allowed  # the test's own thread is untouched
+
+
+# ============================================================================ a 7-axis arm
+
+
+def test_seven_axis_controller_follows_and_refuses_other_joint_counts() -> None:
+    """The Panda's limits through the emulator's reader: its controller speaks 7-joint
+    datagrams, and a 6-joint setpoint (another robot's) is malformed, not applied."""
+    params = load_plant_params(REPO / "deploy" / "robots" / "panda.toml")
+    assert params.q_min.shape == (7,)
+    home = np.radians([0.0, -45.0, 0.0, -135.0, 0.0, 90.0, 45.0])
+    c = ControllerConfig(robot="panda", period_s=T, session_seed=1)
+    logic = ControllerLogic(c, params, home)
+    t = 0.0
+    out = logic.on_datagram(dg.encode_hello(3, "panda"), PEER, t)
+    w = dg.decode(out[0][0], nq=7)
+    assert isinstance(w, dg.Welcome) and len(w.q) == 7
+    np.testing.assert_allclose(w.q, home)
+    target = home + np.radians([5.0, -5.0, 5.0, 5.0, -5.0, 5.0, -5.0])
+    s = (1.0 - np.cos(np.pi * np.arange(1, 301) / 300)) / 2.0
+    seq = 0
+    for k in range(300):
+        seq += 1
+        logic.on_datagram(dg.encode_setpoint(w.session, seq, t, home + s[k] * (target - home)), PEER, t)
+        t += T
+        st = logic.tick(t)
+        assert st is not None
+        state = dg.decode(st[0], nq=7)
+        assert isinstance(state, dg.State) and state.status is ControllerStatus.OK
+        assert state.faults == Fault.NONE and len(state.dq) == 7
+    for _ in range(20):  # settle on the last setpoint
+        t += T
+        st = logic.tick(t)
+    assert st is not None
+    state = dg.decode(st[0])
+    np.testing.assert_allclose(state.q, target, atol=1e-6)  # type: ignore[union-attr]
+    malformed = logic.counters.malformed
+    seq += 1
+    logic.on_datagram(dg.encode_setpoint(w.session, seq, t, np.zeros(6)), PEER, t)
+    assert logic.counters.malformed == malformed + 1
+    t += T
+    st = logic.tick(t)
+    assert st is not None
+    s2 = dg.decode(st[0], nq=7)
+    assert isinstance(s2, dg.State) and s2.seq_ack == seq - 1  # the 6-joint setpoint was not taken
+    np.testing.assert_allclose(s2.q, target, atol=1e-6)
+    with pytest.raises(ConfigError, match="7 finite joint values"):
+        ControllerLogic(c, params, np.zeros(6))
