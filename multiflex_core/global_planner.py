@@ -147,7 +147,7 @@ class GlobalPlanner:
             others: the other robots of the cell (their fixed capsules become obstacles).
             config: settings (``config.roadmap`` drives the build).
             cache_path: ``.npz`` cache file (None: build in memory, no file).
-            extra_configs: (m, 6) extra roadmap vertices (home, station goals).
+            extra_configs: (m, nq) extra roadmap vertices (home, station goals).
             progress: build progress callback ``progress(done, total)``.
             description_sha256: robot description hash (part of the cache key).
             force: rebuild even if the cache file matches.
@@ -175,8 +175,8 @@ class GlobalPlanner:
         """Invalidate against the occupancy, then plan on the roadmap.
 
         Args:
-            q_start: (6,) start [rad] (the measured configuration).
-            q_goal: (6,) goal [rad].
+            q_start: (nq,) start [rad] (the measured configuration).
+            q_goal: (nq,) goal [rad].
             occupied_mask: (n_voxels,) bool or flat voxel ids occupied by others (None: free).
 
         Returns:
@@ -234,7 +234,7 @@ class GlobalPlanner:
         return self.occupancy(q_goal, inflate_m)
 
     def swept(self, path: ArrayLike, inflate_m: float | None = None) -> NDArray[np.int64]:
-        """Sorted voxel ids swept by the body along a joint path (m, 6) (hole-free, conservative)."""
+        """Sorted voxel ids swept by the body along a joint path (m, nq) (hole-free, conservative)."""
         infl = self.config.volume_inflate_m if inflate_m is None else float(inflate_m)
         return self._sweeper.swept(path, moving_only=self.config.moving_only, inflate=infl)
 
@@ -305,7 +305,7 @@ def planners_for_cell(
         config: settings; ``config.roadmap`` is replaced by the cell's ``[roadmap]`` table
             (plus ``roadmap_overrides``) unless ``config`` is given explicitly.
         roadmap_overrides: fields to override in the cell's roadmap table (e.g. n_vertices).
-        extra_configs: robot name -> (m, 6) extra vertices; the robot's home is always added.
+        extra_configs: robot name -> (m, nq) extra vertices; the robot's home is always added.
         progress: ``progress(robot_name, done, total)``.
         force: rebuild even when the cache matches.
     """
@@ -348,7 +348,7 @@ def planners_for_cell(
 def swept_fn(
     grid: VoxelGrid, step: float | None = None
 ) -> Callable[[RobotModel, NDArray[np.float64], float], NDArray[np.int64]]:
-    """A ``(robot, path (m, 6), extra_radius) -> voxel ids`` rasterizer for the Motion Coordinator.
+    """A ``(robot, path (m, nq), extra_radius) -> voxel ids`` rasterizer for the Motion Coordinator.
 
     Uses one :class:`~multiflex_core.voxels.Sweeper` per robot (kept in the closure) and
     leaves out the fixed (base) capsules. A one-row path gives the pose occupancy.

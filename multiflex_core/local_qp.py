@@ -1,5 +1,9 @@
 r"""The Local Planner's one-step QP (trajectory optimization), solved with OSQP every period.
 
+Written below for the paper's six joints (:math:`\mathbb{R}^6`, :math:`1_6`); the code is the
+same for any joint count :math:`n_q` (``LocalQP.nq``, from the limits it is built with): every
+6 of the formulas is :math:`n_q`, and every kernel takes :math:`n_q` from its arrays.
+
 The paper's problem (Sec. "Trajectory optimization")
 ====================================================
 
@@ -25,7 +29,7 @@ period :math:`T`, :math:`H = \mathrm{diag}(\epsilon 1_6, 1_6)`:
 drives :math:`\ddot q` *away* from the desired state (for :math:`\Delta q > 0` it makes
 :math:`\ddot q < 0`). We use :math:`-c^T \ddot q[k+1]`, i.e. the tracking PD the text
 describes: the unconstrained optimum is :math:`\ddot q = c/2` (a PD law with gains
-:math:`K_p/2, K_d/2`). :math:`K_p, K_d` are scalars or per-joint (6,) vectors (element-wise).
+:math:`K_p/2, K_d/2`). :math:`K_p, K_d` are scalars or per-joint (nq,) vectors (element-wise).
 :math:`q_d, \dot q_d` are whatever the trajectory generator hands in (the paper: "the next
 desired"); with :math:`q_d, \dot q_d` sampled at the time of :math:`q[k]` a ramp is tracked with
 zero steady-state error, sampled one period later the robot runs one period ahead.
@@ -873,7 +877,7 @@ def collision_row(
         cfg: supplies alpha, d_react, d_eq.
 
     Returns:
-        ``(g (6,), h)`` with ``g @ q̇[k+1] <= h``; ``g = d̂ᵀJ``, ``h = d̂ᵀv_r - α log s``.
+        ``(g (nq,), h)`` with ``g @ q̇[k+1] <= h``; ``g = d̂ᵀJ``, ``h = d̂ᵀv_r - α log s``.
     """
     n = np.asarray(normal, dtype=np.float64)
     dc = max(float(dist), 0.0)
@@ -896,9 +900,9 @@ class LocalQP:
 
     Args:
         cfg: configuration.
-        q_min, q_max: (6,) joint position limits [rad].
-        dq_max: (6,) joint speed limits [rad/s] (> 0).
-        ddq_max: (6,) joint acceleration limits [rad/s²] (> 0).
+        q_min, q_max: (nq,) joint position limits [rad].
+        dq_max: (nq,) joint speed limits [rad/s] (> 0).
+        ddq_max: (nq,) joint acceleration limits [rad/s²] (> 0).
 
     Raises:
         ConfigError: inconsistent limits.
@@ -1042,16 +1046,16 @@ class LocalQP:
         The command is ``q[k+1] = q[k] + dq_out * T``; q̈[k+1] = (dq_out - dq) / T.
 
         Args:
-            q, dq: (6,) current joint position [rad] and velocity [rad/s]. All arrays:
+            q, dq: (nq,) current joint position [rad] and velocity [rad/s]. All arrays:
                 float64, C-contiguous (anything else is refused as FALLBACK_FAULT: the
                 kernels are compiled at construction and never in the loop).
-            q_d, dq_d: (6,) desired position and velocity from the trajectory generator.
-            G: (>= n_rows, 6) collision rows, ``G[i] @ q̇[k+1] <= h[i]`` (see
+            q_d, dq_d: (nq,) desired position and velocity from the trajectory generator.
+            G: (>= n_rows, nq) collision rows, ``G[i] @ q̇[k+1] <= h[i]`` (see
                 :func:`collision_rows`); rows from ``n_rows`` on are ignored.
             h: (>= n_rows,) right-hand sides [m/s]; ``+inf`` relaxes a row.
             n_rows: rows in use (clamped to max_rows). Pass 0 during NRM and NMA: collision
                 rows off, joint position/velocity/acceleration bounds stay on.
-            dq_out: (6,) output q̇[k+1] [rad/s].
+            dq_out: (nq,) output q̇[k+1] [rad/s].
 
         Returns:
             The status; negative: the deceleration fallback was commanded and counted.

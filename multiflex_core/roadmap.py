@@ -175,8 +175,8 @@ class PlanResult:
 
     Attributes:
         status: outcome.
-        path: (m, 6) joint waypoints [rad] including start and goal (m ≥ 2) when OK;
-            (0, 6) otherwise.
+        path: (m, nq) joint waypoints [rad] including start and goal (m ≥ 2) when OK;
+            (0, nq) otherwise.
         stats: counters.
         message: a human-readable reason for a non-OK status ('' when OK).
     """
@@ -216,9 +216,9 @@ class RoadmapConfig:
         sweep_step_m: max point displacement between edge samples [m]; None → voxel size.
         max_refine: bisection levels of the static certificate per failing interval.
         max_attempts_factor: give up sampling after ``factor · n_vertices`` draws.
-        joint_weights: metric weights (6,); None → lever arms floored at 10 % of the largest.
-        sample_q_min: lower sampling bound (6,) [rad]; None → the joint limits.
-        sample_q_max: upper sampling bound (6,) [rad]; None → the joint limits.
+        joint_weights: metric weights (nq,); None → lever arms floored at 10 % of the largest.
+        sample_q_min: lower sampling bound (nq,) [rad]; None → the joint limits.
+        sample_q_max: upper sampling bound (nq,) [rad]; None → the joint limits.
         max_edge_length: drop k-NN edges longer than this (weighted metric); None: keep all.
         n_connect: nearest valid vertices tried for the start and for the goal connection.
         shortcut_checks: segment checks the shortcutter may spend per query.
@@ -884,7 +884,7 @@ class _Collision:
 
     # ---- kinematics
     def fk(self, Q: NDArray[np.float64]) -> NDArray[np.float64]:
-        """(S, n_caps, 2, 3) capsules for configurations (S, 6)."""
+        """(S, n_caps, 2, 3) capsules for configurations (S, nq)."""
         self.fk_evals += Q.shape[0]
         return self.sweeper.fk(Q)
 
@@ -1039,7 +1039,7 @@ class Roadmap:
         config: the build / query parameters.
         grid: the voxel grid.
         key: the cache key (hex sha256) of what it was built for.
-        q: (N, 6) vertex configurations [rad].
+        q: (N, nq) vertex configurations [rad].
         edges: (E, 2) int32 vertex pairs (i < j).
         edge_length: (E,) weighted joint-space lengths.
         vertex_ok_holding / edge_ok_holding: static clearance also with the held part.
@@ -1205,7 +1205,7 @@ class Roadmap:
             grid: the voxel grid.
             obstacles: all static obstacles (including the other robots' fixed parts).
             config: the build parameters (query-only fields excluded).
-            extra_configs: (m, 6) extra vertices.
+            extra_configs: (m, nq) extra vertices.
             description_sha256: hash of the robot description files (optional, extra safety).
         """
         h = hashlib.sha256()
@@ -1240,7 +1240,7 @@ class Roadmap:
             obstacles: static obstacles, including the other robots' fixed capsules
                 (:func:`merge_obstacles`, :func:`fixed_capsules_of`).
             config: build parameters.
-            extra_configs: (m, 6) configurations to add as vertices when valid (goals, home).
+            extra_configs: (m, nq) configurations to add as vertices when valid (goals, home).
             progress: ``progress(done, total)`` callback.
             description_sha256: hash of the robot description (goes into the key).
         """
@@ -1271,7 +1271,7 @@ class Roadmap:
         )
         if lo.shape != (nq,) or hi.shape != (nq,) or np.any(hi < lo):
             raise ConfigError(
-                "RoadmapConfig.sample_q_min/max", "sampling bounds must be (6,) within the limits"
+                "RoadmapConfig.sample_q_min/max", f"sampling bounds must be ({nq},) within the limits"
             )
         lever = col.lever
         weights = (
@@ -1280,7 +1280,7 @@ class Roadmap:
             else np.maximum(lever, 0.1 * lever.max())
         )
         if weights.shape != (nq,) or np.any(weights <= 0):
-            raise ConfigError("RoadmapConfig.joint_weights", "must be 6 positive numbers")
+            raise ConfigError("RoadmapConfig.joint_weights", f"must be {nq} positive numbers")
         N = int(cfg.n_vertices)
         k = int(cfg.k)
         est_total = N + N * k // 2 + 1
@@ -1671,13 +1671,13 @@ class Roadmap:
         """Find a collision-free joint path from ``q_start`` to ``q_goal``.
 
         Args:
-            q_start: (6,) start configuration [rad] (usually the measured one).
-            q_goal: (6,) goal configuration [rad].
+            q_start: (nq,) start configuration [rad] (usually the measured one).
+            q_goal: (nq,) goal configuration [rad].
             occupied: occupancy (mask or ids) to :meth:`invalidate` with first; None keeps
                 the last one.
 
         Returns:
-            :class:`PlanResult`; the path (m, 6) starts at ``q_start`` and ends at ``q_goal``.
+            :class:`PlanResult`; the path (m, nq) starts at ``q_start`` and ends at ``q_goal``.
         """
         stats = PlanStats()
         nq = int(self.robot.nq)

@@ -748,7 +748,7 @@ def occupancy(
     Args:
         grid: the voxel grid.
         robot: the robot model.
-        q: (6,) joint configuration [rad].
+        q: (nq,) joint configuration [rad].
         moving_only: leave out the fixed (base) capsules.
         inflate: extra radius [m].
 
@@ -825,9 +825,9 @@ def segment_sample_count(
     """Number of equal steps ``n ≥ 1`` so that no capsule point moves more than ``step`` per step.
 
     Args:
-        q_a, q_b: (6,) segment end configurations [rad].
-        lever: (6,) per-joint lever arms [m/rad] (``robot.max_point_speed_bound()``), or
-            (n_capsules, 6) per-capsule lever arms (:func:`capsule_levers`).
+        q_a, q_b: (nq,) segment end configurations [rad].
+        lever: (nq,) per-joint lever arms [m/rad] (``robot.max_point_speed_bound()``), or
+            (n_capsules, nq) per-capsule lever arms (:func:`capsule_levers`).
         step: maximum point displacement per step [m].
     """
     disp = float(np.max(np.asarray(lever) @ np.abs(np.asarray(q_b) - np.asarray(q_a))))
@@ -841,12 +841,12 @@ def path_samples(path: ArrayLike, lever: NDArray[np.float64], step: float) -> ND
     samples are at most ``step`` [m] of point displacement apart.
 
     Args:
-        path: (m, 6) waypoints [rad].
-        lever: (6,) or (n_capsules, 6) lever arms [m/rad].
+        path: (m, nq) waypoints [rad].
+        lever: (nq,) or (n_capsules, nq) lever arms [m/rad].
         step: maximum point displacement between samples [m].
 
     Returns:
-        (k, 6) samples, first = path[0], last = path[-1].
+        (k, nq) samples, first = path[0], last = path[-1].
     """
     P = np.asarray(path, dtype=np.float64)
     if P.ndim != 2 or P.shape[0] < 1:
@@ -1048,7 +1048,7 @@ class Sweeper:
         )  # fmt: skip
 
     def fk(self, Q: NDArray[np.float64]) -> NDArray[np.float64]:
-        """(S, n_capsules, 2, 3) capsules at configurations (S, 6)."""
+        """(S, n_capsules, 2, 3) capsules at configurations (S, nq)."""
         return self.batch_fk(Q)
 
     def swept(
@@ -1057,7 +1057,7 @@ class Sweeper:
         """Sorted voxel ids swept by the active capsules along a piecewise-linear joint path.
 
         Args:
-            path: (m, 6) waypoints [rad]; one row gives the occupancy at that pose.
+            path: (m, nq) waypoints [rad]; one row gives the occupancy at that pose.
             moving_only: leave out the fixed (base) capsules.
             inflate: extra radius on every capsule [m] (clearance built into the volume).
         """
@@ -1103,7 +1103,7 @@ def swept_volume(
     Args:
         grid: the voxel grid.
         robot: the robot model.
-        path: (m, 6) waypoints [rad].
+        path: (m, nq) waypoints [rad].
         step: sample spacing in point displacement [m]; default ``grid.resolution``.
         moving_only: leave out the fixed (base) capsules.
         inflate: extra radius on every capsule [m].
