@@ -534,6 +534,11 @@ class PlanInbox:
         if msg.seq <= self.last_seq[i]:
             return f"seq {msg.seq} is not greater than the last accepted seq {self.last_seq[i]}"
         path = msg.path
+        if path.shape[1] != self.q_min[i].shape[0]:  # the wire carries any nq: check the robot's
+            return (
+                f"path has {path.shape[1]} joints per waypoint, robot '{name}' has "
+                f"{self.q_min[i].shape[0]}"
+            )
         lo = path < self.q_min[i]
         hi = path > self.q_max[i]
         if lo.any() or hi.any():

@@ -319,7 +319,10 @@ def test_bad_plans_are_rejected_before_the_loop(cell: CellConfig) -> None:
         bad: list[tuple[bytes, str]] = [
             (b"\x00garbage", "MessagePack"),
             (msgpack.packb(nan_wire, use_bin_type=True), "NaN"),
-            (msgpack.packb(dict(wire, path=[[2, 5], bytes(80)]), use_bin_type=True), "shape"),
+            (
+                msgpack.packb(dict(wire, path=[[2, 5], bytes(80)]), use_bin_type=True),
+                "path has 5 joints per waypoint, robot 'r1' has 6",
+            ),  # a valid message (any nq travels), refused for this robot
             (PlanMsg("r2", 5, "", "", 0, SubtaskType.RM, good.path).encode(), "robot 'r2'"),
             (
                 PlanMsg(
@@ -343,7 +346,7 @@ def test_bad_plans_are_rejected_before_the_loop(cell: CellConfig) -> None:
         assert inbox.offer(0, good.encode()) is None
         ev = inbox.offer(0, good.encode())  # same seq again: stale
         assert ev is not None and "not greater" in ev.detail and ev.plan_seq == 5
-        assert inbox.counters.rejected == len(bad) + 1 and inbox.counters.undecodable == 3
+        assert inbox.counters.rejected == len(bad) + 1 and inbox.counters.undecodable == 2
         r.wait_for(lambda: r.events(0, EventKind.PLAN_ACCEPTED), 2.0, "the good plan")
         assert r.loop.counters()["plans_applied"] == 1
 
