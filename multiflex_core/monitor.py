@@ -20,6 +20,7 @@ sampling the joint range with a seeded generator.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
@@ -141,8 +142,11 @@ class ClearanceMonitor:
     def set_holding(self, i: int, holding: bool) -> None:
         self.robots[i].set_holding(holding)
 
-    def distances(self, q: NDArray[np.float64], reactive: NDArray[np.bool_]) -> tuple[float, float]:
-        """(separation, clearance) for measured joints ``q`` (R, nq_max) and reactive flags (R,).
+    def distances(
+        self, q: NDArray[np.float64] | Sequence[NDArray[np.float64]], reactive: NDArray[np.bool_]
+    ) -> tuple[float, float]:
+        """(separation, clearance) for measured joints ``q`` (R, nq_max), or one (nq_i,) row per
+        robot, and reactive flags (R,).
 
         Row ``i`` holds robot ``i``'s joints in its first ``nq_i`` columns.
 

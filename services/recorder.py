@@ -724,7 +724,7 @@ class SimRecorder:
             # monitor's own series is decimated and could miss the minimum)
             self._min_sep, self._min_clr = mon.min_separation, mon.min_clearance
             if not self._t_s or self._t_s[-1] < t:
-                q = np.array([p.q for p in sim.plants])
+                q = [p.q for p in sim.plants]  # one (nq,) row per robot: nq may differ
                 sep, clr = mon.distances(q, sim.reactive)
                 self._t_s.append(t)
                 self._sep.append(sep)
