@@ -289,3 +289,51 @@ def test_warm_up_runs_the_row_kernels_and_changes_nothing(cell):
     (a, ca, qa), (b, cb, qb) = runs
     assert np.array_equal(a, b) and ca == cb and np.array_equal(qa, qb)
     assert ca["relaxed_rows"] > 0  # the rows (and their kernels) were in use
+
+
+def test_mixed_joint_counts_viper_and_panda_share_one_planner():
+    """A 6-axis and a 7-axis robot in one planner: (R, nq_max) arrays, each robot in its first
+    nq columns; both reach their goals at once, clear of each other and of the statics."""
+    mixed = load_cell(CELL.parent / "mixed.toml")
+    robots = mixed.build_robots()
+    assert [r.nq for r in robots] == [6, 7]
+    cfg = LocalPlannerConfig.from_mapping(dict(mixed.local_planner))
+    lp = LocalPlanner(robots, mixed.build_statics(), cfg)
+    assert lp.nq == (6, 7) and lp.nq_max == 7 and lp.q.shape == (2, 7)
+    plants = [PlantState(mixed.robot(r.name).home_q()) for r in robots]
+    params = [PlantParams.from_model(r) for r in robots]
+    for i, p in enumerate(plants):
+        lp.resync(i, p.q)
+    with pytest.raises(ValueError, match="has 7 joints"):
+        lp.set_plan(1, 1, np.zeros((2, 6)), reactive=True)  # a 6-joint path for the Panda
+    # the Viper to its brush, the Panda to the shared feeder, at once (reactive)
+    goals = [
+        _goal(mixed, robots[0], "brush_viper", 0.08, plants[0].q),
+        _goal(mixed, robots[1], "feeder", 0.08, plants[1].q),
+    ]
+    for i in range(2):
+        lp.set_plan(i, 1, np.vstack([plants[i].q, goals[i]]), reactive=True)
+    inp = LocalPlannerInput.zeros(2, lp.nq_max)
+    out = LocalPlannerOutput.zeros(2, lp.nq_max)
+    seps = []
+    t = 0.0
+    from multiflex_core.monitor import ClearanceMonitor
+
+    mon = ClearanceMonitor(robots, mixed.build_statics(), cfg.d_eq, cfg.mu, d_react=cfg.d_react)
+    for _ in range(int(8.0 / cfg.period_s)):
+        inp.t = t
+        for i in range(2):
+            inp.q[i, : robots[i].nq] = plants[i].q
+            inp.dq[i, : robots[i].nq] = plants[i].dq
+        st = lp.update(inp, out)
+        assert st in (StepStatus.OK, StepStatus.QP_FALLBACK)
+        assert out.q_cmd[0, 6] == 0.0 and lp.q[0, 6] == 0.0  # the Viper's padding column
+        for i in range(2):
+            step(plants[i], out.q_cmd[i, : robots[i].nq], cfg.period_s, params[i])
+        seps.append(mon.update(t, [p.q for p in plants], np.ones(2, bool)).separation)
+        t += cfg.period_s
+    assert min(seps) >= cfg.d_eq - cfg.mu
+    errs = [float(np.max(np.abs(plants[i].q - goals[i]))) for i in range(2)]
+    assert max(errs) < 1e-3, errs  # both arrived
+    assert all(int(out.phase[i]) == int(RobotPhase.DONE) for i in range(2))
+    assert lp.counters()["faults"] == 0
