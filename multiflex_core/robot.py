@@ -31,9 +31,12 @@ Capsules
     link 1 with both end points on the joint-1 axis (a solid of revolution about that axis).
     Fixed capsules are static obstacles for the other robots.
 
-    Self-collision is *not* a concern of this module: capsules of adjacent links overlap at
-    the joints by design (the chain has no gaps) and no self-distance is ever computed; the
-    joint limits keep the arm clear of itself in the cell's working poses.
+    Self-collision is not computed here: capsules of adjacent links overlap at the joints by
+    design (the chain has no gaps). The roadmap checks the pairs that are at least
+    ``RoadmapConfig.self_collision_gap`` links apart (:func:`multiflex_core.roadmap.
+    self_collision_pairs`) on every vertex and edge; the local planner computes no
+    self-distance (it follows roadmap paths, and the joint limits keep the arm clear of itself
+    in the cell's working poses).
 
 Point Jacobians
     :func:`pinocchio.computeJointJacobians` gives the world spatial Jacobian
