@@ -59,7 +59,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--home-deg",
         type=float,
-        nargs=6,
+        nargs="+",  # one per joint of the description
         metavar="Q",
         help="initial joints [deg] (default: the cell's home_deg, else zeros)",
     )
@@ -95,7 +95,7 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument(
             f"--{key}",
             type=float,
-            nargs=6,
+            nargs="+",  # one per joint (checked by the description reader)
             metavar="V",
             help=f"override the description's {key.replace('-', '_')} [{unit}]",
         )
@@ -195,7 +195,6 @@ def make_emulator(args: argparse.Namespace) -> ControllerEmulator:
         raise ConfigError("--port", f"not a UDP port: {port}")
     period_ms = 4.0 if period_ms is None else period_ms
     description = DEFAULT_DESCRIPTION if description is None else description
-    home_deg = [0.0] * 6 if home_deg is None else home_deg
     params = load_plant_params(
         description,
         tau_s=args.tau_ms * 1e-3,
@@ -206,6 +205,7 @@ def make_emulator(args: argparse.Namespace) -> ControllerEmulator:
             "ddq_max_deg_s2": args.ddq_max_deg_s2,
         },
     )
+    home_deg = [0.0] * params.q_min.shape[0] if home_deg is None else home_deg
     cfg = ControllerConfig(
         robot=args.robot,
         period_s=period_ms * 1e-3,
