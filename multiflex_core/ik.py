@@ -531,7 +531,7 @@ class IKSolver:
 
         Args:
             tool_in_world_target: (4, 4) goal ``tool_in_world``.
-            q_seed: (6,) start and preferred configuration [rad] (clipped into the limits).
+            q_seed: (nq,) start and preferred configuration [rad] (clipped into the limits).
             rng: generator for restart seeds; None -> deterministic seeds.
             n_restarts: restarts after a failed first attempt.
             max_solutions: stop restarting after this many solutions.

@@ -263,7 +263,7 @@ def _segment(
     exact: bool,
     P: NDArray,
 ) -> float:
-    """Solve one synchronized segment; profiles into P (n, 6); returns its duration."""
+    """Solve one synchronized segment; profiles into P (n joints, 6 LSPB values each: t1, a1, vc, tc, t3, a3); returns its duration."""
     n = q0.shape[0]
     for j in range(n):
         for c in range(6):
