@@ -20,6 +20,7 @@ sampling the joint range with a seeded generator.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
@@ -141,13 +142,18 @@ class ClearanceMonitor:
     def set_holding(self, i: int, holding: bool) -> None:
         self.robots[i].set_holding(holding)
 
-    def distances(self, q: NDArray[np.float64], reactive: NDArray[np.bool_]) -> tuple[float, float]:
-        """(separation, clearance) for measured joints ``q`` (R, 6) and reactive flags (R,).
+    def distances(
+        self, q: NDArray[np.float64] | Sequence[NDArray[np.float64]], reactive: NDArray[np.bool_]
+    ) -> tuple[float, float]:
+        """(separation, clearance) for measured joints ``q`` (R, nq_max), or one (nq_i,) row per
+        robot, and reactive flags (R,).
+
+        Row ``i`` holds robot ``i``'s joints in its first ``nq_i`` columns.
 
         Exact capsule distances (the numba kernels of :mod:`multiflex_core.geometry`), inactive
         capsules (an empty held-part slot) and structural static pairs left out.
         """
-        caps = [r.capsules(q[i]) for i, r in enumerate(self.robots)]
+        caps = [r.capsules(q[i][: r.nq]) for i, r in enumerate(self.robots)]
         sep = float("inf")
         n = len(self.robots)
         for i in range(n):

@@ -62,6 +62,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from .errors import MultiflexError
+from .kinematics import SerialChain, batch_capsules_kernel
 
 if TYPE_CHECKING:  # pragma: no cover
     from .robot import RobotModel
@@ -747,7 +748,7 @@ def occupancy(
     Args:
         grid: the voxel grid.
         robot: the robot model.
-        q: (6,) joint configuration [rad].
+        q: (nq,) joint configuration [rad].
         moving_only: leave out the fixed (base) capsules.
         inflate: extra radius [m].
 
@@ -824,9 +825,9 @@ def segment_sample_count(
     """Number of equal steps ``n ≥ 1`` so that no capsule point moves more than ``step`` per step.
 
     Args:
-        q_a, q_b: (6,) segment end configurations [rad].
-        lever: (6,) per-joint lever arms [m/rad] (``robot.max_point_speed_bound()``), or
-            (n_capsules, 6) per-capsule lever arms (:func:`capsule_levers`).
+        q_a, q_b: (nq,) segment end configurations [rad].
+        lever: (nq,) per-joint lever arms [m/rad] (``robot.max_point_speed_bound()``), or
+            (n_capsules, nq) per-capsule lever arms (:func:`capsule_levers`).
         step: maximum point displacement per step [m].
     """
     disp = float(np.max(np.asarray(lever) @ np.abs(np.asarray(q_b) - np.asarray(q_a))))
@@ -840,12 +841,12 @@ def path_samples(path: ArrayLike, lever: NDArray[np.float64], step: float) -> ND
     samples are at most ``step`` [m] of point displacement apart.
 
     Args:
-        path: (m, 6) waypoints [rad].
-        lever: (6,) or (n_capsules, 6) lever arms [m/rad].
+        path: (m, nq) waypoints [rad].
+        lever: (nq,) or (n_capsules, nq) lever arms [m/rad].
         step: maximum point displacement between samples [m].
 
     Returns:
-        (k, 6) samples, first = path[0], last = path[-1].
+        (k, nq) samples, first = path[0], last = path[-1].
     """
     P = np.asarray(path, dtype=np.float64)
     if P.ndim != 2 or P.shape[0] < 1:
@@ -856,72 +857,6 @@ def path_samples(path: ArrayLike, lever: NDArray[np.float64], step: float) -> ND
         t = (np.arange(1, n + 1, dtype=np.float64) / n)[:, None]
         chunks.append(P[i] + t * (P[i + 1] - P[i]))
     return np.concatenate(chunks, axis=0)
-
-
-@numba.njit(cache=True)
-def _batch_fk_kernel(
-    Q: NDArray[np.float64],
-    X_R: NDArray[np.float64],
-    X_t: NDArray[np.float64],
-    axes: NDArray[np.float64],
-    cap_joint: NDArray[np.int64],
-    cap_local: NDArray[np.float64],
-    out: NDArray[np.float64],
-) -> None:
-    """World capsule end points for many configurations of a revolute serial chain.
-
-    ``T_j = T_{j-1} · X_j · Rot(axis_j, q_j)``, ``T_0 = I``; capsule points ``T_{j(c)} p``.
-    """
-    nj = X_R.shape[0]
-    R = np.empty((nj, 3, 3))
-    t = np.empty((nj, 3))
-    M = np.empty((3, 3))
-    for s in range(Q.shape[0]):
-        for a in range(3):
-            for b in range(3):
-                R[0, a, b] = 1.0 if a == b else 0.0
-            t[0, a] = 0.0
-        for j in range(1, nj):
-            # parent · X_j
-            for a in range(3):
-                t[j, a] = t[j - 1, a]
-                for b in range(3):
-                    t[j, a] += R[j - 1, a, b] * X_t[j, b]
-                    acc = 0.0
-                    for k in range(3):
-                        acc += R[j - 1, a, k] * X_R[j, k, b]
-                    M[a, b] = acc
-            # · Rot(axis, q)  (Rodrigues)
-            x = axes[j, 0]
-            y = axes[j, 1]
-            z = axes[j, 2]
-            c = math.cos(Q[s, j - 1])
-            sn = math.sin(Q[s, j - 1])
-            C = 1.0 - c
-            r00 = c + x * x * C
-            r01 = x * y * C - z * sn
-            r02 = x * z * C + y * sn
-            r10 = y * x * C + z * sn
-            r11 = c + y * y * C
-            r12 = y * z * C - x * sn
-            r20 = z * x * C - y * sn
-            r21 = z * y * C + x * sn
-            r22 = c + z * z * C
-            for a in range(3):
-                m0 = M[a, 0]
-                m1 = M[a, 1]
-                m2 = M[a, 2]
-                R[j, a, 0] = m0 * r00 + m1 * r10 + m2 * r20
-                R[j, a, 1] = m0 * r01 + m1 * r11 + m2 * r21
-                R[j, a, 2] = m0 * r02 + m1 * r12 + m2 * r22
-        for ci in range(cap_joint.shape[0]):
-            j = cap_joint[ci]
-            for e in range(2):
-                for a in range(3):
-                    acc = t[j, a]
-                    for b in range(3):
-                        acc += R[j, a, b] * cap_local[ci, e, b]
-                    out[s, ci, e, a] = acc
 
 
 class BatchFK:
@@ -952,34 +887,16 @@ class BatchFK:
             self.fast = False
 
     def _setup(self) -> None:
-        import pinocchio as pin
-
         robot = self.robot
         model = robot.pin_model
         specs = robot.capsule_specs
         nq = int(robot.nq)
         if model.njoints != nq + 1 or model.nq != nq:
             raise ValueError("not a plain serial chain")
-        data = model.createData()
-        q0 = np.zeros(nq)
-        pin.forwardKinematics(model, data, q0)
-        nj = model.njoints
-        self._X_R = np.zeros((nj, 3, 3))
-        self._X_t = np.zeros((nj, 3))
-        self._axes = np.zeros((nj, 3))
-        for j in range(1, nj):
-            if model.joints[j].nq != 1 or model.joints[j].idx_q != j - 1:
-                raise ValueError("not a revolute chain in q order")
-            if model.parents[j] != j - 1:
-                raise ValueError("not a serial chain")
-            self._X_R[j] = model.jointPlacements[j].rotation
-            self._X_t[j] = model.jointPlacements[j].translation
-            J = pin.computeJointJacobian(model, data, q0, j)
-            w = J[3:, model.joints[j].idx_v]
-            v = J[:3, model.joints[j].idx_v]
-            if np.linalg.norm(v) > 1e-12 or abs(np.linalg.norm(w) - 1.0) > 1e-9:
-                raise ValueError("not a revolute joint through its frame origin")
-            self._axes[j] = w
+        chain = SerialChain.from_pinocchio(model, strict=True)
+        self._X_R = chain.X_R
+        self._X_t = chain.X_t
+        self._axes = chain.axes
         cj = np.zeros(len(specs), dtype=np.int64)
         cl = np.zeros((len(specs), 2, 3))
         for c, spec in enumerate(specs):
@@ -994,7 +911,7 @@ class BatchFK:
 
     def _kernel(self, Q: NDArray[np.float64]) -> NDArray[np.float64]:
         out = np.empty((Q.shape[0], self.n_caps, 2, 3))
-        _batch_fk_kernel(
+        batch_capsules_kernel(
             np.ascontiguousarray(Q, dtype=np.float64), self._X_R, self._X_t, self._axes,
             self._cap_joint, self._cap_local, out,
         )  # fmt: skip
@@ -1131,7 +1048,7 @@ class Sweeper:
         )  # fmt: skip
 
     def fk(self, Q: NDArray[np.float64]) -> NDArray[np.float64]:
-        """(S, n_capsules, 2, 3) capsules at configurations (S, 6)."""
+        """(S, n_capsules, 2, 3) capsules at configurations (S, nq)."""
         return self.batch_fk(Q)
 
     def swept(
@@ -1140,7 +1057,7 @@ class Sweeper:
         """Sorted voxel ids swept by the active capsules along a piecewise-linear joint path.
 
         Args:
-            path: (m, 6) waypoints [rad]; one row gives the occupancy at that pose.
+            path: (m, nq) waypoints [rad]; one row gives the occupancy at that pose.
             moving_only: leave out the fixed (base) capsules.
             inflate: extra radius on every capsule [m] (clearance built into the volume).
         """
@@ -1186,7 +1103,7 @@ def swept_volume(
     Args:
         grid: the voxel grid.
         robot: the robot model.
-        path: (m, 6) waypoints [rad].
+        path: (m, nq) waypoints [rad].
         step: sample spacing in point displacement [m]; default ``grid.resolution``.
         moving_only: leave out the fixed (base) capsules.
         inflate: extra radius on every capsule [m].
