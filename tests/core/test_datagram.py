@@ -191,7 +191,8 @@ def test_every_truncation_is_rejected(msg: dg.Datagram, data: st.DataObject) -> 
         st.booleans(),
         st.text(max_size=3),
         st.binary(max_size=3),
-        st.lists(st.integers(), max_size=3),
+        # integers msgpack can carry (a wire never holds a larger one)
+        st.lists(st.integers(-(2**63), 2**64 - 1), max_size=3),
         st.just(math.nan),
         st.just(math.inf),
         st.just(-math.inf),
