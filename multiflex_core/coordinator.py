@@ -531,7 +531,8 @@ class MotionCoordinator:
     def _box_mask(self, lo: Sequence[float], hi: Sequence[float]) -> NDArray[np.bool_]:
         """Voxels whose centre lies in the world box [lo, hi]."""
         c = self.grid.centers(np.arange(self._n_vox, dtype=np.int64))
-        return np.all((c >= np.asarray(lo)) & (c <= np.asarray(hi)), axis=1)
+        mask: NDArray[np.bool_] = np.all((c >= np.asarray(lo)) & (c <= np.asarray(hi)), axis=1)
+        return mask
 
     def _volume(self, s: _Slot, path: NDArray[np.float64], extra: float) -> NDArray[np.bool_]:
         return self._mask(self._swept(s.model, np.atleast_2d(path), extra))
@@ -733,7 +734,7 @@ class MotionCoordinator:
                 reason = reason or WaitReason.BODY
         if self._zone_mask is not None and not blockers:
             if self._needs_zone(s, req) and self._zone_owner not in (None, s.name):
-                blockers.append(self._zone_owner)  # type: ignore[arg-type]
+                blockers.append(self._zone_owner)
                 reason = WaitReason.INTERLOCK
         if blockers:
             assert reason is not None
@@ -1089,7 +1090,7 @@ class MotionCoordinator:
         self._note_resolution(o, waiters, rep, f"moved {o.name} to a clearing pose")
         return True
 
-    def _yield(self, y: _Slot, x: _Slot, rep: CycleReport) -> bool:
+    def _yield(self, y: _Slot, x: _Slot, rep: CycleReport) -> bool | None:
         """``y`` clears the way for ``x`` (standoff): keep clear ``x``'s goal reservation (or
         its pending goal volume) and its body."""
         keep = np.zeros(self._n_vox, dtype=bool)
@@ -1174,7 +1175,7 @@ class MotionCoordinator:
     def _clearing_candidates(self, o: _Slot, keep: NDArray[np.bool_]) -> NDArray[np.int64]:
         """Roadmap vertices of ``o`` whose stored body voxels do not touch ``keep``, nearest
         (weighted joint metric, from its measured configuration) first."""
-        rm = o.planner.roadmap  # type: ignore[attr-defined]
+        rm = o.planner.roadmap
         Q = np.asarray(rm.q, dtype=float)
         ok = np.ones(Q.shape[0], dtype=bool)
         ptr = getattr(rm, "vox2vert_indptr", None)

@@ -355,7 +355,8 @@ class StaticObstacles:
 
 
 def _dot(x: FloatArray, y: FloatArray) -> FloatArray:
-    return np.einsum("...i,...i->...", x, y)
+    out: FloatArray = np.einsum("...i,...i->...", x, y)
+    return out
 
 
 def _clip01(x: FloatArray) -> FloatArray:

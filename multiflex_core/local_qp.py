@@ -344,7 +344,7 @@ class LocalQPStats:
 
 
 @numba.njit(cache=True)
-def _decelerate(q, dq, T, lim, dq_out):  # pragma: no cover - numba
+def _decelerate(q, dq, T, lim, dq_out):  # type: ignore[no-untyped-def]  # pragma: no cover - numba
     """v = dq - clip(dq, ±ddq_max T), then into the position box where the accel limit allows."""
     nq = q.shape[0]
     for j in range(nq):
@@ -392,7 +392,7 @@ def joint_box(
 
 
 @numba.njit(cache=True)
-def _prepare(
+def _prepare(  # type: ignore[no-untyped-def]
     q, dq, q_d, dq_d, G, h, n_rows, T, c_scale, lim, gain, vec, Gs, hs, lu, Ax2d, iinfo, brake
 ):  # pragma: no cover - numba
     """Build the scaled 6-variable problem (module docstring) into the preallocated buffers.
@@ -460,7 +460,7 @@ def _prepare(
 
 
 @numba.njit(cache=True)
-def _qr(act, start, nact, Gs, Q, R):  # pragma: no cover - numba
+def _qr(act, start, nact, Gs, Q, R):  # type: ignore[no-untyped-def]  # pragma: no cover - numba
     """Gram-Schmidt (twice) QR of the active normals N = Q R (Q 6 x nact, R nact x nact).
 
     Columns before ``start`` are kept (they do not depend on later ones), so adding a
@@ -504,7 +504,7 @@ def _qr(act, start, nact, Gs, Q, R):  # pragma: no cover - numba
 
 
 @numba.njit(cache=True)
-def _eq_solve(act, nact, vec, Gs, hs, Q, R, lam, x, w):  # pragma: no cover - numba
+def _eq_solve(act, nact, vec, Gs, hs, Q, R, lam, x, w):  # type: ignore[no-untyped-def]  # pragma: no cover - numba
     """Optimum on the active set as equalities: N^T N λ = N^T v* - b, x = v* - N λ.
 
     With N = Q R: R λ = Q^T v* - R^{-T} b =: w, and x = v* - Q w.
@@ -540,7 +540,7 @@ def _eq_solve(act, nact, vec, Gs, hs, Q, R, lam, x, w):  # pragma: no cover - nu
 
 
 @numba.njit(cache=True)
-def _active_set(
+def _active_set(  # type: ignore[no-untyped-def]
     vec, Gs, hs, n_rows, y, use_y, feas_tol, max_iter, x, Q, R, fw, iw, iinfo
 ):  # pragma: no cover - numba
     """Goldfarb-Idnani dual active set for min ½‖v - v*‖² s.t. lo <= v <= hi, Gs v <= hs (exact).
@@ -726,7 +726,7 @@ def _active_set(
 
 
 @numba.njit(cache=True)
-def _finish(x, vec, Gs, hs, n_rows, dq_out):  # pragma: no cover - numba
+def _finish(x, vec, Gs, hs, n_rows, dq_out):  # type: ignore[no-untyped-def]  # pragma: no cover - numba
     """Clip x into the box, write dq_out; return the max violation of the (unit) rows."""
     nq = vec.shape[1]
     for j in range(nq):
@@ -747,7 +747,7 @@ def _finish(x, vec, Gs, hs, n_rows, dq_out):  # pragma: no cover - numba
 
 
 @numba.njit(cache=True)
-def _rows_kernel(
+def _rows_kernel(  # type: ignore[no-untyped-def]
     normals, J, v_r, dist, m, alpha, d_react, d_eq, G_out, h_out, dist_out, idx_out
 ):  # pragma: no cover - numba
     nq = G_out.shape[1]
@@ -1028,7 +1028,8 @@ class LocalQP:
 
     def desired_velocity(self) -> NDArray[np.float64]:
         """v* of the last solve: the unconstrained optimum [rad/s] (view; do not modify)."""
-        return self._vec[0]
+        v: NDArray[np.float64] = self._vec[0]
+        return v
 
     def solve(
         self,
@@ -1086,7 +1087,17 @@ class LocalQP:
 
     # ---------------------------------------------------------------- internals
 
-    def _solve(self, q, dq, q_d, dq_d, G, h, n_rows, dq_out) -> QPStatus:
+    def _solve(
+        self,
+        q: NDArray[np.float64],
+        dq: NDArray[np.float64],
+        q_d: NDArray[np.float64],
+        dq_d: NDArray[np.float64],
+        G: NDArray[np.float64],
+        h: NDArray[np.float64],
+        n_rows: int,
+        dq_out: NDArray[np.float64],
+    ) -> QPStatus:
         st = self.stats
         n_rows = int(n_rows)
         st.n_rows = n_rows

@@ -238,7 +238,7 @@ class CellPlanner:
         self.timeline: list[TimelineEntry] = []
         self.failures: list[dict[str, Any]] = []
         self.log: list[str] = []  # human-readable decisions (bounded)
-        ev = {e.name: float(e.at_s) for e in job.timed_events}
+        ev = {e.name: float(e.at_s or 0.0) for e in job.timed_events}
         if event_times:
             ev.update({k: float(v) for k, v in event_times.items()})
         self._timed = sorted(ev.items(), key=lambda kv: (kv[1], kv[0]))

@@ -174,7 +174,7 @@ def _brake_bound(dist: float, a: float, dt: float) -> float:
 
 
 @numba.njit(cache=True, nogil=True, fastmath=False)
-def _step_kernel(
+def _step_kernel(  # type: ignore[no-untyped-def]
     q, dq, c_prev, q_cmd, dt, g, q_min, q_max, dq_max, ddq_max, hold
 ):  # pragma: no cover
     # (compiled; covered through step()/decelerate())

@@ -66,7 +66,8 @@ def _quat_from_R(R: NDArray[np.float64]) -> NDArray[np.float64]:
     y = np.copysign(y, R[0, 2] - R[2, 0])
     z = np.copysign(z, R[1, 0] - R[0, 1])
     q = np.array([w, x, y, z])
-    return q / np.linalg.norm(q)
+    unit: NDArray[np.float64] = q / np.linalg.norm(q)
+    return unit
 
 
 def _R_from_quat(q: NDArray[np.float64]) -> NDArray[np.float64]:

@@ -593,7 +593,8 @@ class RobotModel:
     def tool_pose(self, q: NDArray[np.float64]) -> FloatArray:
         """Tool (TCP) pose ``tool_in_world`` (4, 4) at q. Does not touch the update() state."""
         pin.forwardKinematics(self._model, self._data_aux, np.asarray(q, dtype=np.float64))
-        return self._data_aux.oMi[self._tip_joint].homogeneous @ self._joint_tool_h
+        T: FloatArray = self._data_aux.oMi[self._tip_joint].homogeneous @ self._joint_tool_h
+        return T
 
     def link_pose(self, link: str, q: NDArray[np.float64]) -> FloatArray:
         """Pose (4, 4) of any URDF link in the world at q (not for the hot path).
@@ -605,7 +606,8 @@ class RobotModel:
             raise ConfigError(f"robot '{self.name}'", f"no URDF link named {link!r}")
         fid = self._model.getFrameId(link, pin.BODY)
         pin.forwardKinematics(self._model, self._data_aux, np.asarray(q, dtype=np.float64))
-        return pin.updateFramePlacement(self._model, self._data_aux, fid).homogeneous.copy()
+        T: FloatArray = pin.updateFramePlacement(self._model, self._data_aux, fid).homogeneous.copy()
+        return T
 
     def capsules(
         self, q: NDArray[np.float64], out: NDArray[np.float64] | None = None
@@ -714,7 +716,8 @@ class RobotModel:
 
         Column k is joint k's twist [v at the world origin; omega], in the world frame.
         """
-        return self._J
+        J: FloatArray = self._J
+        return J
 
     def max_point_speed_bound(self) -> FloatArray:
         """(nq,) lever arms [m/rad]: ||dp|| <= sum_j lever[j] |dq_j| for any capsule point.

@@ -395,8 +395,8 @@ class Simulation:
         park = {n: cell.robot(n).home_q() for n in self.names}
         rng = np.random.default_rng(cfg.seed)
         event_times = {
-            e.name: float(e.at_s)
-            + (float(rng.uniform(0.0, cfg.arrival_jitter_s)) if e.at_s > 0 else 0.0)
+            e.name: float(e.at_s or 0.0)
+            + (float(rng.uniform(0.0, cfg.arrival_jitter_s)) if (e.at_s or 0.0) > 0 else 0.0)
             for e in job.timed_events
         }
         self.planner = CellPlanner.for_cell(
@@ -736,9 +736,9 @@ def makespan_bound(
         part_total[task.part] = part_total.get(task.part, 0.0) + total
     arrivals: dict[int | None, float] = {}
     for e in job.timed_events:
-        for p in job.parts:
-            if e.name == f"part_{p.index}_arrived":
-                arrivals[p.index] = float(e.at_s or 0.0)
+        for part in job.parts:
+            if e.name == f"part_{part.index}_arrived":
+                arrivals[part.index] = float(e.at_s or 0.0)
     work = sum(dur.values()) / max(1, len(names))
     chain = max((arrivals.get(p, 0.0) + d for p, d in part_total.items()), default=0.0)
     out = {"work_s": work, "chain_s": chain}

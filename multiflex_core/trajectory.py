@@ -229,7 +229,7 @@ def _solve_vc(d: float, v0: float, v1: float, vm: float, a: float, T: float) -> 
 
 
 @numba.njit(cache=True)
-def _set_full(P: NDArray, j: int, vc: float, v0: float, v1: float, a: float, T: float) -> None:
+def _set_full(P: NDArray[np.float64], j: int, vc: float, v0: float, v1: float, a: float, T: float) -> None:
     """Write the full-acceleration profile (t1, a1, vc, tc, t3, a3) into P[j]."""
     e0 = vc - v0
     e1 = v1 - vc
@@ -254,14 +254,14 @@ def _rest_time(d: float, vm: float, a: float) -> float:
 
 @numba.njit(cache=True)
 def _segment(
-    q0: NDArray,
-    q1: NDArray,
-    v0: NDArray,
-    v1: NDArray,
-    vm: NDArray,
-    am: NDArray,
+    q0: NDArray[np.float64],
+    q1: NDArray[np.float64],
+    v0: NDArray[np.float64],
+    v1: NDArray[np.float64],
+    vm: NDArray[np.float64],
+    am: NDArray[np.float64],
     exact: bool,
-    P: NDArray,
+    P: NDArray[np.float64],
 ) -> float:
     """Solve one synchronized segment; profiles into P (n joints, 6 LSPB values each: t1, a1, vc, tc, t3, a3); returns its duration."""
     n = q0.shape[0]
@@ -360,7 +360,7 @@ def _segment(
 
 
 @numba.njit(cache=True)
-def _eval(P: NDArray, j: int, q0: float, v0: float, tau: float) -> tuple[float, float]:
+def _eval(P: NDArray[np.float64], j: int, q0: float, v0: float, tau: float) -> tuple[float, float]:
     """Position and velocity of joint j's 3-phase profile at segment time tau."""
     t1 = P[j, 0]
     a1 = P[j, 1]
@@ -379,16 +379,16 @@ def _eval(P: NDArray, j: int, q0: float, v0: float, tau: float) -> tuple[float, 
 
 
 @numba.njit(cache=True)
-def _acc(P: NDArray, j: int, tau: float) -> float:
+def _acc(P: NDArray[np.float64], j: int, tau: float) -> float:
     if tau < P[j, 0]:
-        return P[j, 1]
+        return float(P[j, 1])
     if tau < P[j, 0] + P[j, 3]:
         return 0.0
-    return P[j, 5]
+    return float(P[j, 5])
 
 
 @numba.njit(cache=True)
-def _emit(C: NDArray, k: int, t0: float, T: float, q0: NDArray, v0: NDArray, P: NDArray) -> int:
+def _emit(C: NDArray[np.float64], k: int, t0: float, T: float, q0: NDArray[np.float64], v0: NDArray[np.float64], P: NDArray[np.float64]) -> int:
     """Append the pieces of one segment (start t0, duration T) to C; returns new count."""
     n = q0.shape[0]
     bp = np.empty(2 * n)
@@ -427,17 +427,17 @@ def _emit(C: NDArray, k: int, t0: float, T: float, q0: NDArray, v0: NDArray, P: 
 
 @numba.njit(cache=True)
 def _build(
-    W: NDArray,
-    vm: NDArray,
-    am: NDArray,
-    dq0: NDArray,
+    W: NDArray[np.float64],
+    vm: NDArray[np.float64],
+    am: NDArray[np.float64],
+    dq0: NDArray[np.float64],
     exact: bool,
-    C: NDArray,
-    wp_times: NDArray,
-    vias: NDArray,
-    Wp: NDArray,
-    P: NDArray,
-    Th: NDArray,
+    C: NDArray[np.float64],
+    wp_times: NDArray[np.float64],
+    vias: NDArray[np.float64],
+    Wp: NDArray[np.float64],
+    P: NDArray[np.float64],
+    Th: NDArray[np.float64],
 ) -> int:
     """Plan through W (m, n) from velocity dq0; pieces into C; returns the piece count.
 
@@ -503,9 +503,9 @@ def _build(
 
 
 @numba.njit(cache=True)
-def _locate(C: NDArray, hint: NDArray, t: float) -> int:
+def _locate(C: NDArray[np.float64], hint: NDArray[np.int64], t: float) -> int:
     K = C.shape[0]
-    k = hint[0]
+    k: int = hint[0]
     if C[k, 0] <= t:
         if k + 1 >= K or t < C[k + 1, 0]:
             return k
@@ -528,7 +528,7 @@ def _locate(C: NDArray, hint: NDArray, t: float) -> int:
 
 
 @numba.njit(cache=True)
-def _sample(C: NDArray, hint: NDArray, t: float, q_out: NDArray, dq_out: NDArray) -> None:
+def _sample(C: NDArray[np.float64], hint: NDArray[np.int64], t: float, q_out: NDArray[np.float64], dq_out: NDArray[np.float64]) -> None:
     n = (C.shape[1] - 1) // 3
     if q_out.shape[0] != n or dq_out.shape[0] != n:
         raise TrajectoryError("sample(): q_out and dq_out must have shape (n_joints,)")
@@ -545,7 +545,7 @@ def _sample(C: NDArray, hint: NDArray, t: float, q_out: NDArray, dq_out: NDArray
 
 @numba.njit(cache=True)
 def _sample_full(
-    C: NDArray, hint: NDArray, t: float, q_out: NDArray, dq_out: NDArray, ddq_out: NDArray
+    C: NDArray[np.float64], hint: NDArray[np.int64], t: float, q_out: NDArray[np.float64], dq_out: NDArray[np.float64], ddq_out: NDArray[np.float64]
 ) -> None:
     n = (C.shape[1] - 1) // 3
     if q_out.shape[0] != n or dq_out.shape[0] != n or ddq_out.shape[0] != n:

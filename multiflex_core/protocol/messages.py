@@ -232,7 +232,7 @@ def _v_enum(t: str, n: str, v: object, cls: type[StrEnum]) -> Any:
     raise _fail(t, n, f"{_short(v)} is not one of {allowed}")
 
 
-def _v_array(t: str, n: str, v: object, shape: tuple[int | None, ...], max_rows: int) -> NDArray:
+def _v_array(t: str, n: str, v: object, shape: tuple[int | None, ...], max_rows: int) -> NDArray[np.float64]:
     """Validate an array field; returns a read-only C-contiguous float64 array."""
     if (
         isinstance(v, np.ndarray)
@@ -297,7 +297,8 @@ def _v_free_map(t: str, n: str, v: object) -> dict[str, Any]:
     if not isinstance(v, Mapping):
         raise _fail(t, n, f"expected a map, got {type(v).__name__}")
     budget = [MAX_FREE_NODES]
-    return _copy_free(t, n, v, 1, budget)
+    out: dict[str, Any] = _copy_free(t, n, v, 1, budget)
+    return out
 
 
 def _copy_free(t: str, path: str, v: object, depth: int, budget: list[int]) -> Any:
@@ -357,7 +358,7 @@ class Message:
         for f in fields(self):  # type: ignore[arg-type]
             v = getattr(self, f.name)
             if f.name in self._ARRAY_FIELDS:
-                a: NDArray = v
+                a: NDArray[np.float64] = v
                 out[f.name] = [list(a.shape), a.astype("<f8", copy=False).tobytes()]
             elif isinstance(v, StrEnum):
                 out[f.name] = v.value
@@ -369,7 +370,7 @@ class Message:
 
     def encode(self) -> bytes:
         """MessagePack bytes of this message."""
-        data = msgpack.packb(self.to_wire(), use_bin_type=True)
+        data: bytes = msgpack.packb(self.to_wire(), use_bin_type=True)
         if len(data) > MAX_MESSAGE_BYTES:
             raise ProtocolError(
                 type(self).__name__, f"encodes to {len(data)} bytes > {MAX_MESSAGE_BYTES}"
