@@ -88,7 +88,7 @@ def run(args: argparse.Namespace) -> int:
 
     from multiflex_core.clock import MonotonicClock
     from multiflex_core.protocol import keys
-    from services.cli.submit import resolve_zenoh_config
+    from services.client import resolve_zenoh_config
     from services.common import bridge as br
     from services.recorder import read_metadata, replay
 

@@ -16,7 +16,8 @@ import math
 import sys
 from typing import Any
 
-from services.cli.submit import EXIT_OK, EXIT_UNREACHABLE, add_common
+from services.cli.submit import add_common
+from services.client import EXIT_OK, EXIT_UNREACHABLE
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -235,7 +236,7 @@ def render(report: dict[str, Any]) -> str:
 def run(args: argparse.Namespace) -> int:
     import asyncio
 
-    from services.cli.submit import DEFAULT_RUN_DIR, resolve_cell_name, resolve_zenoh_config
+    from services.client import DEFAULT_RUN_DIR, resolve_cell_name, resolve_zenoh_config
 
     try:
         cell = resolve_cell_name(args.cell, args.run_dir)

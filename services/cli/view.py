@@ -120,7 +120,7 @@ def run(args: argparse.Namespace) -> int:
 
             feeder = threading.Thread(target=play, name="view-replay", daemon=True)
         else:
-            from services.cli.submit import resolve_zenoh_config
+            from services.client import resolve_zenoh_config
             from services.common import bridge as br
 
             session = br.open_session(resolve_zenoh_config(args.zenoh_config, args.run_dir))

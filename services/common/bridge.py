@@ -92,7 +92,7 @@ __all__ = [
 
 T = TypeVar("T")
 
-DEFAULT_CONFIG_FILE = Path(__file__).resolve().parent.parent / "deploy" / "zenoh" / "peer.json5"
+DEFAULT_CONFIG_FILE = Path(__file__).resolve().parents[2] / "deploy" / "zenoh" / "peer.json5"
 """Peer mode, loopback, multicast off (``deploy/zenoh/peer.json5``)."""
 DEFAULT_PORT = 7447
 """The hub port of ``deploy/zenoh/peer.json5`` (Zenoh's customary port)."""

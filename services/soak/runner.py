@@ -4,7 +4,7 @@ One run (:meth:`SoakRunner.run`):
 
 1. a copy of the cell with free UDP ports and the soak manifest
    (:mod:`services.soak.manifest`) go into ``<out>/run``; the supervisor is started as a
-   child in its own process group (:class:`services.cli.demo.Stack`, a free Zenoh hub
+   child in its own process group (:class:`services.stack.Stack`, a free Zenoh hub
    port) and the soak waits for every process to be ready;
 2. for ``duration_s`` the robots are kept moving:
 
@@ -215,15 +215,16 @@ class SoakRunner:
         Raises:
             SoakStartError: the stack did not start.
         """
-        from deploy.supervisor import read_cell
-        from services.cli.demo import Stack, cell_with_free_ports
+        from multiflex_core.cell import load_cell
+        from services.stack import Stack, cell_with_free_ports
 
         from .manifest import ManifestOptions, build_manifest, dumps_toml
 
         cfg = self.cfg
         self.run_dir.mkdir(parents=True, exist_ok=True)
         self.cell_path = cell_with_free_ports(cfg.cell, self.run_dir / "cell.toml")
-        self.cell_name, self.robots = read_cell(self.cell_path)
+        cell = load_cell(self.cell_path)
+        self.cell_name, self.robots = cell.name, tuple(cell.robot_names)
         with_planner = cfg.drive != "plans"
         opts = ManifestOptions(
             robots=self.robots,
@@ -294,7 +295,7 @@ class SoakRunner:
                         sub.undeclare()
 
     async def _observe_with(self, bridge: Any, stack: Any) -> None:
-        from services.cli.submit import wait_for_service, wait_planner_ready
+        from services.client import wait_for_service, wait_planner_ready
 
         cfg = self.cfg
         obs = self.obs
@@ -520,7 +521,7 @@ class SoakRunner:
     async def _drive_jobs(self, bridge: Any, t_end: float) -> None:
         from multiflex_core.protocol import keys
         from multiflex_core.protocol.messages import JobSubmit
-        from services.cli.submit import follow_job, load_spec, submit_spec
+        from services.client import follow_job, load_spec, submit_spec
 
         from .jobs import soak_job
 
@@ -642,10 +643,10 @@ class SoakRunner:
     # ------------------------------------------------------------------ collecting
 
     def _collect(self, stack: Any, stack_status: int | None) -> dict[str, Any]:
-        from services.cli.demo import _events
+        from services.stack import read_events
 
         rd = self.run_dir
-        events = _events(rd / "events.jsonl")
+        events = read_events(rd / "events.jsonl")
         starts: dict[str, int] = {}
         for e in events:
             if e.get("event") == "start" and "name" in e:

@@ -31,7 +31,7 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
 
     async def go() -> bool:
-        from services.cli.submit import wait_planner_ready
+        from services.client import wait_planner_ready
         from services.common.bridge import Bridge
 
         async with Bridge.open(args.zenoh_config) as bridge:

@@ -112,7 +112,7 @@ class Client:
         return asyncio.run_coroutine_threadsafe(coro, self.loop).result(timeout_s)
 
     def wait_planner_ready(self, timeout_s: float) -> bool:
-        from services.cli.submit import wait_for_service, wait_planner_ready
+        from services.client import wait_for_service, wait_planner_ready
 
         return bool(
             self.call(wait_for_service(self.bridge, CN, "planner", timeout_s), timeout_s + 10)
@@ -120,7 +120,7 @@ class Client:
         )
 
     def submit(self, spec: dict[str, Any]) -> str:
-        from services.cli.submit import submit_spec
+        from services.client import submit_spec
 
         code, text = self.call(
             submit_spec(self.bridge, CN, m.JobSubmit(spec, "test_faults").encode())
@@ -132,7 +132,7 @@ class Client:
         return list(self.call(self.bridge.get(keys.job_submit(CN), payload, timeout_s=20.0), 40))
 
     def status(self, job_id: str) -> m.JobStatus | None:
-        from services.cli.submit import query_status
+        from services.client import query_status
 
         return self.call(query_status(self.bridge, CN, job_id), 30)  # type: ignore[no-any-return]
 
@@ -157,8 +157,8 @@ class FaultStack:
     """The stack under the supervisor with the soak manifest (emulators with the tap)."""
 
     def __init__(self, base: Path, **manifest_kw: Any) -> None:
-        from services.cli.demo import Stack, cell_with_free_ports
         from services.soak.manifest import ManifestOptions, build_manifest, dumps_toml
+        from services.stack import Stack, cell_with_free_ports
 
         self.run_dir = (base / "run").resolve()
         cell = cell_with_free_ports(CELL_FILE, self.run_dir / "cell.toml")
@@ -198,7 +198,7 @@ class FaultStack:
         return int(doc["children"][name]["pid"])
 
     def events(self, kind: str, name: str) -> list[dict[str, Any]]:
-        from services.cli.demo import _events
+        from services.stack import read_events as _events
 
         return [
             e

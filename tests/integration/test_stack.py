@@ -82,7 +82,7 @@ def sim_summary(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
 
 @pytest.fixture(scope="module")
 def stack(tmp_path_factory: pytest.TempPathFactory, sim_summary: dict[str, Any]) -> Iterator[Any]:
-    from services.cli.demo import Stack, cell_with_free_ports
+    from services.stack import Stack, cell_with_free_ports
 
     d = tmp_path_factory.mktemp("stack")
     run_dir = d / "run"
@@ -107,7 +107,7 @@ def _zcfg(stack: Any) -> Path:
 
 
 async def _submit_raw(stack: Any, payload: bytes) -> Any:
-    from services.cli.submit import wait_for_service
+    from services.client import wait_for_service
     from services.common.bridge import Bridge
 
     async with Bridge.open(_zcfg(stack)) as bridge:
