@@ -72,6 +72,12 @@ def build_parser() -> argparse.ArgumentParser:
         "--peer-port", type=int, default=0, help="the only client port accepted (0 = any)"
     )
     p.add_argument(
+        "--monitor-port",
+        type=int,
+        help="send a copy of every STATE datagram to this UDP port on 127.0.0.1 (the cell "
+        "monitor; 0 = none; default: the cell's [monitor] port, else none)",
+    )
+    p.add_argument(
         "--watchdog-periods", type=int, default=3, help="missed periods before a protective stop"
     )
     p.add_argument(
@@ -179,6 +185,7 @@ def make_emulator(args: argparse.Namespace) -> ControllerEmulator:
         args.description,
         args.home_deg,
     )
+    monitor_port = args.monitor_port
     if args.cell is not None:
         from multiflex_core.cell import load_cell
 
@@ -189,10 +196,13 @@ def make_emulator(args: argparse.Namespace) -> ControllerEmulator:
         home_deg = list(spec.home_deg) if home_deg is None else home_deg
         if period_ms is None and "period_ms" in cell.local_planner:
             period_ms = float(cell.local_planner["period_ms"])
+        monitor_port = cell.monitor_port if monitor_port is None else monitor_port
     if port is None:
         raise ConfigError("--port", "give --port or --cell with the robot's udp_port")
     if not 0 <= port <= 65535:
         raise ConfigError("--port", f"not a UDP port: {port}")
+    if monitor_port is not None and not 0 <= monitor_port <= 65535:
+        raise ConfigError("--monitor-port", f"not a UDP port: {monitor_port}")
     period_ms = 4.0 if period_ms is None else period_ms
     description = DEFAULT_DESCRIPTION if description is None else description
     home_deg = [0.0] * 6 if home_deg is None else home_deg
@@ -230,6 +240,7 @@ def make_emulator(args: argparse.Namespace) -> ControllerEmulator:
         injection=injection,
         clock=MonotonicClock(spin_s=max(args.spin_us, 0.0) * 1e-6),
         rt_priority=args.rt_priority,
+        monitor_port=monitor_port or None,
     )
 
 
@@ -263,6 +274,12 @@ def main(argv: list[str] | None = None) -> int:
         "controller %s listening on %s:%d, period %.3f ms, watchdog %d periods",
         args.robot or "-", LOOPBACK, emu.port, emu.cfg.period_s * 1e3, emu.cfg.watchdog_periods,
     )  # fmt: skip
+    if emu.monitor_addr is not None:
+        log.info(
+            "controller %s: state copies to the cell monitor at %s:%d",
+            args.robot or "-",
+            *emu.monitor_addr,
+        )
     rc = 0
     while not stop.is_set():
         now = clock.now()

@@ -10,8 +10,10 @@ Loop (absolute deadlines ``t_k = t_0 + k·T`` on a :class:`~multiflex_core.clock
    period (watchdog, plant step, STATE to the peer), ``k += 1``.
 
 A tick later than one whole period counts an overrun; the plant still advances
-by the elapsed periods (up to 10) so its motion stays in physical time. The
-thread optionally runs SCHED_FIFO (``rt_priority``, below the RT loop's); if the
+by the elapsed periods (up to 10) so its motion stays in physical time. With a
+``monitor_port``, a copy of every STATE datagram also goes to ``127.0.0.1:monitor_port``
+(the independent cell monitor; sent from the same socket, so the monitor knows the robot
+by the sender's port). The thread optionally runs SCHED_FIFO (``rt_priority``, below the RT loop's); if the
 OS refuses, a warning is logged and it runs at normal priority. An unexpected
 exception in the loop becomes FAULT (robot brakes and holds), is counted and
 logged at a limited rate; the loop keeps running.
@@ -60,6 +62,8 @@ class ControllerEmulator:
         injection: receive-side fault injection (tests).
         clock: time source (default :class:`MonotonicClock`).
         rt_priority: SCHED_FIFO priority of the loop thread (None: normal scheduling).
+        monitor_port: UDP port on 127.0.0.1 that gets a copy of every STATE datagram (the
+            cell monitor; None: no copies).
     """
 
     def __init__(
@@ -71,6 +75,7 @@ class ControllerEmulator:
         injection: FaultInjection | None = None,
         clock: Clock | None = None,
         rt_priority: int | None = None,
+        monitor_port: int | None = None,
     ) -> None:
         self.cfg = cfg
         self.logic = ControllerLogic(cfg, params, q_home, injection)
@@ -81,6 +86,8 @@ class ControllerEmulator:
         self.overruns = 0
         self.send_errors = 0
         self.loop_errors = 0
+        self.monitor_addr = (LOOPBACK, monitor_port) if monitor_port else None
+        self.monitor_send_errors = 0
         self.rt_enabled = False
         self._lock = threading.Lock()
         self._stop = threading.Event()
@@ -165,6 +172,8 @@ class ControllerEmulator:
             overruns=self.overruns,
             send_errors=self.send_errors,
             loop_errors=self.loop_errors,
+            monitor_port=self.monitor_addr[1] if self.monitor_addr else None,
+            monitor_send_errors=self.monitor_send_errors,
             rt=self.rt_enabled,
         )
         return s
@@ -197,6 +206,14 @@ class ControllerEmulator:
                 self._sock.sendto(data, addr)
             except OSError:
                 self.send_errors += 1
+
+    def _copy_to_monitor(self, out: tuple[bytes, tuple[str, int]] | None) -> None:
+        if out is None or self.monitor_addr is None:
+            return
+        try:
+            self._sock.sendto(out[0], self.monitor_addr)
+        except OSError:  # the monitor is not the robot's peer: never a send error of the link
+            self.monitor_send_errors += 1
 
     def _drain(self) -> None:
         sock = self._sock
@@ -266,6 +283,7 @@ class ControllerEmulator:
                         next_t += missed * T
                     out1 = logic.tick(now)
                 self._send(out1)
+                self._copy_to_monitor(out1)
                 next_t += T
             except Exception as exc:  # the boundary: never let the loop die
                 self._on_loop_error(exc)

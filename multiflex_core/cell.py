@@ -35,6 +35,8 @@ A cell file is TOML (``deploy/cells/*.toml``)::
     [local_planner]   # fields of multiflex_core.local_qp.LocalQPConfig and the loop
     [planner]         # planning-cycle settings
     [roadmap]         # roadmap build parameters (n_vertices, k, seed, ...)
+    [monitor]         # the cell monitor: port = 47100 (UDP on 127.0.0.1: every controller
+                      # sends it a copy of its states), sample_hz, publish_hz, stale_s
 
 Everything is parsed and validated once, into frozen dataclasses; a bad file is a
 :class:`~multiflex_core.errors.ConfigError` naming the field.
@@ -211,6 +213,13 @@ class CellConfig:
             if r.name == name:
                 return r
         raise ConfigError(f"cell '{self.name}'", f"unknown robot {name!r} (robots: {', '.join(self.robot_names)})")
+
+    @property
+    def monitor_port(self) -> int | None:
+        """``[monitor] port``: the UDP port on 127.0.0.1 where every controller sends a copy of
+        its state datagrams for the cell monitor (None when the cell sets none)."""
+        port = self.monitor.get("port")
+        return int(port) if port else None
 
     def station(self, name: str) -> Station:
         try:
@@ -429,6 +438,15 @@ def parse_cell(data: Mapping[str, Any], base_dir: Path | None = None, source: st
             raise ConfigError(f"{source}: [{key}]", "must be a table")
         return dict(t)
 
+    monitor = table("monitor")
+    mport = monitor.get("port", 0)
+    if isinstance(mport, bool) or not isinstance(mport, int) or not 0 <= mport <= 65535:
+        raise ConfigError(
+            f"{source}: [monitor] port", f"expected a port number 0..65535, got {mport!r}"
+        )
+    if mport and mport in ports:
+        raise ConfigError(f"{source}: [monitor] port", f"port {mport} is a robot's udp_port")
+
     return CellConfig(
         name=name,
         path=None,
@@ -439,7 +457,7 @@ def parse_cell(data: Mapping[str, Any], base_dir: Path | None = None, source: st
         local_planner=table("local_planner"),
         planner=table("planner"),
         roadmap=table("roadmap"),
-        monitor=table("monitor"),
+        monitor=monitor,
     )
 
 

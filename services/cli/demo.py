@@ -1,7 +1,8 @@
 """``multiflex demo CELL.toml JOB.toml``: the whole stack end to end, then a clean stop.
 
-1. writes a copy of the cell with free UDP ports for the controllers and the cell monitor (``--free-ports``,
-   the default; the roadmap cache does not depend on ports) into a fresh run directory;
+1. writes a copy of the cell with free UDP ports for the controllers and the cell monitor
+   (``--free-ports``, the default; the roadmap cache does not depend on ports) into a
+   fresh run directory;
 2. starts the supervisor (``multiflex up … --port 0``: a free Zenoh hub port) as a
    child in its own process group;
 3. waits until the supervisor reports every process ready and the planner's liveliness

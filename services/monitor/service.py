@@ -4,9 +4,18 @@
 
 It never sees a plan's geometry or a planner's model: it builds its *own* robot models
 from the cell file and recomputes every robot's capsules from the **measured** joint
-positions — the controllers' state datagrams, relayed unchanged by the RT local planner
-as ``RobotStateMsg.q`` on ``robots/<r>/state`` — with
-:class:`multiflex_core.monitor.ClearanceMonitor`:
+positions with :class:`multiflex_core.monitor.ClearanceMonitor`. The measured positions
+come from the controllers themselves, so that the monitor audits the RT process instead
+of trusting it: every controller sends a copy of each STATE datagram it sends to the RT
+process to the monitor's UDP port on 127.0.0.1 (the cell's ``[monitor] port``, or
+``--udp-port``; ``python -m controller_emu --monitor-port``); the monitor decodes them
+(:mod:`multiflex_core.protocol.datagram`) and tells the robots apart by the sender's
+port (each robot's controller port in the cell). What the RT process publishes on
+``robots/<r>/state`` is not read then. Without a port (a monitor on another host, which
+the datagrams do not reach) it falls back to those relayed states, ``RobotStateMsg.q``,
+and says so in its log.
+
+Figures:
 
 * robot–robot separation: the smallest capsule–capsule distance between two robots
   (always; the paper's verification figure);
@@ -24,7 +33,7 @@ A sample is taken at most ``sample_hz`` times a second, only when every robot ha
 state younger than ``stale_s`` and at least one is new (one sample costs ~2.5 ms for two
 six-axis arms on the development VM: 50 Hz ≈ 12 % of a core).
 
-Cell file (optional): ``[monitor] sample_hz``, ``publish_hz``, ``stale_s``.
+Cell file (optional): ``[monitor] port``, ``sample_hz``, ``publish_hz``, ``stale_s``.
 SIGTERM / SIGINT: clean stop, exit 0.
 """
 
@@ -46,6 +55,7 @@ import numpy as np
 
 from multiflex_core.clock import Clock, MonotonicClock
 from multiflex_core.errors import ProtocolError
+from multiflex_core.protocol import datagram as dg
 from multiflex_core.protocol import keys
 from multiflex_core.protocol import messages as m
 
@@ -54,6 +64,8 @@ if TYPE_CHECKING:  # pragma: no cover
     from services.common.bridge import Bridge
 
 log = logging.getLogger("services.monitor")
+
+LOOPBACK = "127.0.0.1"
 
 __all__ = ["CellMonitor", "MonitorConfig", "main"]
 
@@ -64,6 +76,9 @@ class MonitorConfig:
 
     Attributes:
         name: process name (liveliness token, telemetry key).
+        udp_port: UDP port on 127.0.0.1 where the controllers' state copies arrive (0 = any
+            free port, read back from :attr:`CellMonitor.udp_port`); None: take the states
+            the RT process relays on ``robots/<r>/state``.
         sample_hz: highest sampling rate [Hz].
         publish_hz: MonitorMsg rate [Hz].
         stale_s: a robot state older than this blocks sampling [s].
@@ -71,6 +86,7 @@ class MonitorConfig:
     """
 
     name: str = "monitor"
+    udp_port: int | None = None
     sample_hz: float = 50.0
     publish_hz: float = 10.0
     stale_s: float = 1.0
@@ -83,6 +99,7 @@ class MonitorConfig:
         try:
             cfg = cls(
                 name=name,
+                udp_port=cell.monitor_port,
                 sample_hz=float(t.get("sample_hz", d.sample_hz)),
                 publish_hz=float(t.get("publish_hz", d.publish_hz)),
                 stale_s=float(t.get("stale_s", d.stale_s)),
@@ -139,6 +156,12 @@ class CellMonitor:
             structural_static_pairs(r, self.statics, lp.d_react, rng) for r in self.monitor.robots
         ]
         n = len(self.names)
+        # the controllers' state copies: a robot is known by its controller's port
+        self._by_port = {cell.robot(r).udp_port: i for i, r in enumerate(self.names)}
+        self._copies: list[tuple[bytes, float] | None] = [None] * n
+        self._transport: asyncio.DatagramTransport | None = None
+        self.udp_port: int | None = None
+        """The bound port of the state copies (None: relayed states)."""
         self.q = np.zeros((n, 6))
         self.reactive = np.ones(n, dtype=bool)
         self.holding = np.zeros(n, dtype=bool)
@@ -151,25 +174,39 @@ class CellMonitor:
         self._win_clr_at: tuple[np.ndarray, np.ndarray] | None = None
         self._violations_seen = 0
         self._compute_ms: deque[float] = deque(maxlen=1000)
-        self.counters = {"samples": 0, "states": 0, "plans": 0, "bad_messages": 0, "published": 0}
+        self.counters = {
+            "samples": 0,
+            "states": 0,
+            "plans": 0,
+            "bad_messages": 0,
+            "published": 0,
+            "foreign_datagrams": 0,
+        }
 
     async def run(self, stop: asyncio.Event) -> None:
         """Serve until ``stop`` is set."""
         br = self.bridge
         cell = self.cell.name
-        states = br.subscribe(keys.robot_state_all(cell), maxsize=4096)
+        tasks = []
+        if self.cfg.udp_port is not None:
+            await self._open_copies(self.cfg.udp_port)
+            source = f"the controllers' state copies on {LOOPBACK}:{self.udp_port}"
+        else:
+            states = br.subscribe(keys.robot_state_all(cell), maxsize=4096)
+            tasks.append(asyncio.create_task(self._consume_states(states)))
+            source = "the states the RT process relays (no [monitor] port: it is trusted)"
         plans = br.subscribe(keys.robot_plan_all(cell), maxsize=1024)
         pub = br.publisher(keys.monitor(cell))
         br.declare_token(keys.alive(cell, self.cfg.name))
         log.info(
-            "monitor '%s' on cell '%s': %d robots, required clearance %.4f m",
+            "monitor '%s' on cell '%s': %d robots, required clearance %.4f m; states from %s",
             self.cfg.name,
             cell,
             len(self.names),
             self.monitor.required,
+            source,
         )
-        tasks = [
-            asyncio.create_task(self._consume_states(states)),
+        tasks += [
             asyncio.create_task(self._consume_plans(plans)),
             asyncio.create_task(self._sample_loop(pub)),
             asyncio.create_task(self._telemetry_loop()),
@@ -180,6 +217,9 @@ class CellMonitor:
             for t in tasks:
                 t.cancel()
             await asyncio.gather(*tasks, return_exceptions=True)
+            if self._transport is not None:
+                self._transport.close()
+                self._transport = None
         log.info(
             "monitor stopped: %d samples, min separation %s m, min clearance %s m, violations %d",
             self.monitor.samples,
@@ -200,6 +240,45 @@ class CellMonitor:
                 continue
             self.q[i] = msg.q
             self._t_state[i] = self.clock.now()
+            self._seen[i] = True
+            self._fresh = True
+            self.counters["states"] += 1
+
+    async def _open_copies(self, port: int) -> None:
+        loop = asyncio.get_running_loop()
+        transport, _ = await loop.create_datagram_endpoint(
+            lambda: _StateCopies(self), local_addr=(LOOPBACK, port)
+        )
+        self._transport = transport
+        self.udp_port = int(transport.get_extra_info("sockname")[1])
+
+    def on_datagram(self, data: bytes, addr: tuple[str, int], t: float) -> None:
+        """One datagram on the monitor's port: keep it as its robot's newest state copy
+        (decoded when the next sample is taken: only the newest one per robot is)."""
+        i = self._by_port.get(addr[1]) if addr[0] == LOOPBACK else None
+        if i is None:
+            self.counters["foreign_datagrams"] += 1
+            if self.counters["foreign_datagrams"] <= 5:
+                log.warning("datagram from %s:%d, which is no controller of the cell", *addr)
+            return
+        self._copies[i] = (data, t)
+
+    def _take_copies(self) -> None:
+        """Decode the newest state copy of every robot that sent one since the last call."""
+        for i, item in enumerate(self._copies):
+            if item is None:
+                continue
+            self._copies[i] = None
+            data, t = item
+            try:
+                st = dg.decode(data)
+                if not isinstance(st, dg.State):
+                    raise ProtocolError("State", f"a {type(st).__name__} datagram, not a STATE")
+            except ProtocolError as exc:
+                self._bad(f"udp:{self.udp_port} from robot {self.names[i]}", exc)
+                continue
+            self.q[i] = st.q
+            self._t_state[i] = t
             self._seen[i] = True
             self._fresh = True
             self.counters["states"] += 1
@@ -227,6 +306,8 @@ class CellMonitor:
 
     def sample(self, t: float) -> bool:
         """Take one sample if the data allow it; True if taken."""
+        if self.cfg.udp_port is not None:
+            self._take_copies()
         if not self._fresh or not self._seen.all():
             return False
         if np.any(t - self._t_state > self.cfg.stale_s):
@@ -409,6 +490,19 @@ class CellMonitor:
                 log.warning("telemetry: %s", exc)
 
 
+class _StateCopies(asyncio.DatagramProtocol):
+    """The monitor's UDP endpoint: hands every datagram to the monitor, stamped on arrival."""
+
+    def __init__(self, monitor: CellMonitor) -> None:
+        self.monitor = monitor
+
+    def datagram_received(self, data: bytes, addr: tuple[str, int]) -> None:
+        self.monitor.on_datagram(data, addr, self.monitor.clock.now())
+
+    def error_received(self, exc: Exception) -> None:  # pragma: no cover - ICMP on loopback
+        log.debug("monitor socket: %s", exc)
+
+
 def _opt(x: float) -> float | None:
     return float(x) if math.isfinite(x) else None
 
@@ -433,6 +527,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="Zenoh JSON5 (default: deploy/zenoh/peer.json5)",
     )
     p.add_argument("--name", default="monitor", help="process name (liveliness token)")
+    p.add_argument(
+        "--udp-port",
+        type=int,
+        default=None,
+        help="UDP port on 127.0.0.1 for the controllers' state copies (default: the cell's "
+        "[monitor] port; -1: none, take the states the RT process relays)",
+    )
     p.add_argument(
         "--sample-hz",
         type=float,
@@ -462,6 +563,10 @@ async def _main(args: argparse.Namespace) -> int:
         if not args.sample_hz > 0:
             raise ValueError(f"--sample-hz must be > 0, got {args.sample_hz}")
         cfg = replace(cfg, sample_hz=args.sample_hz)
+    if args.udp_port is not None:
+        if not -1 <= args.udp_port <= 65535:
+            raise ValueError(f"--udp-port must be a port number (or -1), got {args.udp_port}")
+        cfg = replace(cfg, udp_port=None if args.udp_port < 0 else args.udp_port)
     loop = asyncio.get_running_loop()
     stop = asyncio.Event()
     loop.add_signal_handler(signal.SIGINT, stop.set)
