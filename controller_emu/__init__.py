@@ -1,4 +1,4 @@
-"""Ethernet-style robot-controller emulator (UDP) and the independent cell monitor.
+"""Ethernet-style robot-controller emulator (UDP): it knows only datagrams.
 
 - :mod:`.controller` — the controller logic without I/O (sessions, setpoint limit
   checks, watchdog / protective stop, servo model :mod:`multiflex_core.plant`, counters,

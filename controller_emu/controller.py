@@ -49,11 +49,10 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from multiflex_core.errors import ConfigError, ProtocolError
+from multiflex_core.histogram import FULL_FIELDS, Histogram
 from multiflex_core.plant import PlantParams, PlantState, decelerate, step
 from multiflex_core.protocol import datagram as dg
 from multiflex_core.protocol.datagram import ControllerCounters, ControllerStatus, Fault
-
-from .histogram import LogHistogram
 
 __all__ = ["ControllerConfig", "ControllerLogic", "FaultInjection", "LOOPBACK"]
 
@@ -216,7 +215,7 @@ class ControllerLogic:
         self.status = ControllerStatus.NOT_CONNECTED
         self.faults = Fault.NONE
         self.counters = _Counters()
-        self.arrival = LogHistogram(lo=1e-6, hi=10.0, bins_per_decade=20)
+        self.arrival = Histogram()
         """Inter-arrival time of in-order setpoints of the session [s]."""
         self.injection = injection if injection is not None and injection.enabled else None
         self._inj_rng = np.random.default_rng(injection.seed if injection is not None else 0)
@@ -543,5 +542,5 @@ class ControllerLogic:
             "q": self.plant.q.tolist(),
             "dq": self.plant.dq.tolist(),
             "counters": self.counters.as_dict(),
-            "arrival_interval_us": self.arrival.summary(),
+            "arrival_interval_us": self.arrival.summary_us(FULL_FIELDS),
         }

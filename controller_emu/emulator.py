@@ -32,11 +32,11 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from multiflex_core.clock import Clock, MonotonicClock
+from multiflex_core.histogram import FULL_FIELDS, Histogram
 from multiflex_core.plant import PlantParams
 from multiflex_core.protocol.datagram import ControllerCounters, ControllerStatus, Fault
 
 from .controller import LOOPBACK, ControllerConfig, ControllerLogic, FaultInjection
-from .histogram import LogHistogram
 
 __all__ = ["ControllerEmulator"]
 
@@ -81,7 +81,7 @@ class ControllerEmulator:
         self.logic = ControllerLogic(cfg, params, q_home, injection)
         self.clock: Clock = clock if clock is not None else MonotonicClock()
         self.rt_priority = rt_priority
-        self.wake_late = LogHistogram(lo=1e-6, hi=10.0, bins_per_decade=20)
+        self.wake_late = Histogram()
         """Lateness of each tick behind its deadline [s]."""
         self.overruns = 0
         self.send_errors = 0
@@ -164,7 +164,7 @@ class ControllerEmulator:
         """Counters, status, jitter summaries [µs], overruns (a JSON-able dict)."""
         with self._lock:
             s = self.logic.snapshot()
-            s["wake_late_us"] = self.wake_late.summary()
+            s["wake_late_us"] = self.wake_late.summary_us(FULL_FIELDS)
         s.update(
             robot=self.cfg.robot,
             port=self.port,

@@ -80,6 +80,7 @@ from numpy.typing import NDArray
 
 from multiflex_core.clock import Clock
 from multiflex_core.errors import ConfigError, ProtocolError
+from multiflex_core.histogram import Histogram as LatencyHistogram
 from multiflex_core.local_planner import (
     LocalPlanner,
     LocalPlannerInput,
@@ -204,129 +205,7 @@ def _fault_names(v: int) -> str:
 
 # --------------------------------------------------------------------------- histogram
 
-
-class LatencyHistogram:
-    """Fixed-size log-linear histogram of durations (HdrHistogram-style), in integer ns.
-
-    Values below 32 ns are exact; above, each power of two is split into 16 sub-buckets
-    (≤ 6.25 % relative resolution). 672 buckets cover up to ~2^45 ns (9.8 h); larger
-    values land in the last bucket. Memory never grows with run time, ``add`` allocates
-    nothing beyond small ints (~0.5 µs in CPython).
-    """
-
-    __slots__ = ("counts", "n", "total_ns", "max_ns", "min_ns")
-    N_BUCKETS = 672
-
-    def __init__(self, *, array: bool = False) -> None:
-        # a list for the histograms the loop fills (``add`` on a list is cheapest); an int64
-        # array for run totals, which only ever merge windows (no list → array round trip)
-        self.counts: Any = np.zeros(self.N_BUCKETS, np.int64) if array else [0] * self.N_BUCKETS
-        self.n = 0
-        self.total_ns = 0
-        self.max_ns = 0
-        self.min_ns = -1
-
-    def add(self, x_s: float) -> None:
-        """Record one duration [s] (negative → 0)."""
-        v = int(x_s * 1e9)
-        if v < 0:
-            v = 0
-        e = v.bit_length() - 5
-        if e < 0:
-            e = 0
-        i = (e << 4) + (v >> e)
-        if i >= 672:
-            i = 671
-        self.counts[i] += 1
-        self.n += 1
-        self.total_ns += v
-        if v > self.max_ns:
-            self.max_ns = v
-        if v < self.min_ns or self.min_ns < 0:
-            self.min_ns = v
-
-    @staticmethod
-    def bucket_upper_ns(i: int) -> int:
-        """Upper edge [ns] (exclusive) of bucket ``i``."""
-        if i < 32:
-            return i + 1
-        e = (i >> 4) - 1
-        m = i - (e << 4)
-        return (m + 1) << e
-
-    def reset(self) -> None:
-        """Forget everything (not while another thread adds)."""
-        self.counts[:] = _ZEROS
-        self.n = 0
-        self.total_ns = 0
-        self.max_ns = 0
-        self.min_ns = -1
-
-    def merge(self, other: LatencyHistogram) -> None:
-        """Add ``other``'s counts into this one (vectorised: a short GIL hold)."""
-        self._merge_array(np.asarray(other.counts, dtype=np.int64), other)
-
-    def _merge_array(self, a: NDArray[np.int64], other: LatencyHistogram) -> None:
-        if isinstance(self.counts, np.ndarray):
-            self.counts += a
-        else:
-            self.counts[:] = (np.asarray(self.counts, dtype=np.int64) + a).tolist()
-        self.n += other.n
-        self.total_ns += other.total_ns
-        self.max_ns = max(self.max_ns, other.max_ns)
-        if other.min_ns >= 0 and (self.min_ns < 0 or other.min_ns < self.min_ns):
-            self.min_ns = other.min_ns
-
-    def quantile_s(self, p: float) -> float:
-        """``p``-quantile [s]: the upper edge of the bucket holding it, clamped to the max
-        (conservative); NaN when empty."""
-        return self.quantiles_s((p,))[0]
-
-    def quantiles_s(self, ps: Sequence[float]) -> list[float]:
-        """Several quantiles in one vectorised pass (upper bucket edges, clamped to max)."""
-        if self.n == 0:
-            return [math.nan] * len(ps)
-        cum = np.cumsum(np.asarray(self.counts, dtype=np.int64))
-        return self._quantiles(cum, np.asarray(ps, dtype=float))
-
-    def _quantiles(self, cum: NDArray[np.int64], ps: NDArray[np.float64]) -> list[float]:
-        """Quantiles [s] from the cumulative counts (upper bucket edges, clamped to max)."""
-        idx = np.minimum(np.searchsorted(cum, ps * self.n, side="left"), self.N_BUCKETS - 1)
-        return [min(_UPPER_NS[int(i)], self.max_ns) * 1e-9 for i in idx]
-
-    def drain_into(self, total: LatencyHistogram) -> dict[str, float]:
-        """:meth:`summary_us`, then add the counts into ``total`` and :meth:`reset` — with
-        one list → array conversion (~40 µs here instead of ~110 µs for the three calls:
-        the publishing thread holds the GIL for it)."""
-        if self.n == 0:
-            return {"n": 0}
-        a = np.array(self.counts, dtype=np.int64)
-        out = self._summary(np.cumsum(a))
-        total._merge_array(a, self)
-        self.reset()
-        return out
-
-    def summary_us(self) -> dict[str, float]:
-        """``n``, ``mean``, ``p50``, ``p99``, ``p999``, ``max`` [µs] (only ``n`` when empty)."""
-        if self.n == 0:
-            return {"n": 0}
-        return self._summary(np.cumsum(np.asarray(self.counts, dtype=np.int64)))
-
-    def _summary(self, cum: NDArray[np.int64]) -> dict[str, float]:
-        p50, p99, p999 = self._quantiles(cum, _SUMMARY_PS)
-        return {
-            "n": self.n,
-            "mean": self.total_ns / self.n * 1e-3,
-            "p50": p50 * 1e6,
-            "p99": p99 * 1e6,
-            "p999": p999 * 1e6,
-            "max": self.max_ns * 1e-3,
-        }
-
-
-_ZEROS = [0] * LatencyHistogram.N_BUCKETS
-_SUMMARY_PS = np.array((0.5, 0.99, 0.999))
-_UPPER_NS = [LatencyHistogram.bucket_upper_ns(i) for i in range(LatencyHistogram.N_BUCKETS)]
+_UPPER_NS = LatencyHistogram().upper_ns  # upper bucket edges [ns] of the default layout
 
 STAGES = ("wake_late", "read", "plans", "update", "send", "compute", "kin_dist", "traj", "qp")
 """Histogram names: wake lateness, the four stages of a cycle (read = controller I/O in,

@@ -1,8 +1,11 @@
 """``multiflex soak``: the whole stack under the supervisor for a while, with a timing report.
 
+Its histograms are :class:`multiflex_core.histogram.Histogram` s with 0.78 % resolution
+(``Histogram(8, 44)``, memory independent of duration); figures from them are
+``summary_us(MIN_FIELDS, ndigits=3)``.
+
 Modules:
 
-* :mod:`.hist` — a fixed-size HdrHistogram-style histogram (memory independent of duration);
 * :mod:`.emu` — ``python -m services.soak.emu``: the controller emulator of
   :mod:`controller_emu` with a recording tap (high-resolution inter-arrival histogram,
   status / session timeline, setpoint-jump figures, periodic snapshots);

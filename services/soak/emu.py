@@ -6,8 +6,8 @@ The same emulator as ``python -m controller_emu`` (same flags, same
 *observes* the logic's decisions and records, with fixed memory:
 
 * the setpoint inter-arrival time and its jitter ``|Δt − T|`` in
-  :class:`~services.soak.hist.HdrHistogram` s (0.8 % resolution; the emulator's own
-  histogram has 20 bins per decade, ±6 %, too coarse for jitter at 4 ms);
+  :class:`~multiflex_core.histogram.Histogram` s of 0.78 % resolution (the emulator's own
+  has 6.25 %, too coarse for jitter at 4 ms);
 * a bounded timeline of what a test must see: sessions opened and closed, status
   transitions (with the time since the last accepted setpoint and the missed periods at
   a watchdog trip), the robot coming to rest after a stop, resets, and the first
@@ -50,11 +50,10 @@ from numpy.typing import ArrayLike
 from controller_emu.controller import ControllerConfig, ControllerLogic, FaultInjection
 from multiflex_core.clock import MonotonicClock
 from multiflex_core.errors import ConfigError
+from multiflex_core.histogram import MIN_FIELDS, Histogram
 from multiflex_core.plant import PlantParams
 from multiflex_core.protocol import datagram as dg
 from multiflex_core.protocol.datagram import ControllerStatus
-
-from .hist import HdrHistogram
 
 __all__ = ["TapLogic", "build_parser", "main"]
 
@@ -69,9 +68,7 @@ class _ArrivalTee:
 
     __slots__ = ("orig", "inter", "jitter", "period_s")
 
-    def __init__(
-        self, orig: Any, inter: HdrHistogram, jitter: HdrHistogram, period_s: float
-    ) -> None:
+    def __init__(self, orig: Any, inter: Histogram, jitter: Histogram, period_s: float) -> None:
         self.orig = orig
         self.inter = inter
         self.jitter = jitter
@@ -104,8 +101,8 @@ class TapLogic(ControllerLogic):
         timeline_len: int = 2048,
     ) -> None:
         super().__init__(cfg, params, q_home, injection)
-        self.interarrival = HdrHistogram(8)
-        self.jitter = HdrHistogram(8)
+        self.interarrival = Histogram(8, 44)
+        self.jitter = Histogram(8, 44)
         self.arrival = _ArrivalTee(self.arrival, self.interarrival, self.jitter, cfg.period_s)  # type: ignore[assignment]
         self.timeline: deque[dict[str, Any]] = deque(maxlen=timeline_len)
         self.timeline_dropped = 0
@@ -204,8 +201,8 @@ class TapLogic(ControllerLogic):
         """The tap's figures (small; the recent timeline only)."""
         tl = list(self.timeline)
         return {
-            "interarrival_us": self.interarrival.summary_us(),
-            "jitter_us": self.jitter.summary_us(),
+            "interarrival_us": self.interarrival.summary_us(MIN_FIELDS, ndigits=3),
+            "jitter_us": self.jitter.summary_us(MIN_FIELDS, ndigits=3),
             "max_lag_ratio": self.max_lag_ratio,
             "accepted_while_stopped": self.accepted_while_stopped,
             "stop_speedups": self.stop_speedups,
@@ -231,13 +228,7 @@ def snapshot(emu: Any, full: bool = False) -> dict[str, Any]:
         if full:
             t["interarrival_hist"] = tap.interarrival.to_dict()
             t["jitter_hist"] = tap.jitter.to_dict()
-            wl = emu.wake_late
-            t["wake_late_loghist"] = {
-                "lo": wl.lo,
-                "hi": wl.hi,
-                "bpd": wl.bpd,
-                "counts": list(wl.counts),
-            }
+            t["wake_late_hist"] = emu.wake_late.to_dict()
     s["tap"] = t
     s["pid"] = os.getpid()
     return s

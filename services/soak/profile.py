@@ -8,7 +8,7 @@ assembly), the trajectory sample and the one-step QP. This profile runs the same
 in lockstep (no sockets), on the soak's motion pattern — every robot back and forth
 between home and an offset configuration, a new RM plan when the last one is done — and
 times each of those calls with ``time.perf_counter`` through thin wrappers, into
-:class:`~services.soak.hist.HdrHistogram` s. It runs after the stack has stopped (so it
+:class:`~multiflex_core.histogram.Histogram` s. It runs after the stack has stopped (so it
 does not disturb the soak), at normal priority: figures are comparable with each other
 and with the same run's un-instrumented ``update``, not with the SCHED_FIFO loop's.
 ``set_plan`` (trajectory generation when a plan arrives) is timed too.
@@ -23,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from .hist import HdrHistogram
+from multiflex_core.histogram import MIN_FIELDS, Histogram
 
 __all__ = ["stage_profile"]
 
@@ -31,7 +31,7 @@ __all__ = ["stage_profile"]
 class _TimedRobot:
     """Forwards everything to a robot model; times ``update`` (kinematics)."""
 
-    def __init__(self, robot: Any, hist: HdrHistogram) -> None:
+    def __init__(self, robot: Any, hist: Histogram) -> None:
         object.__setattr__(self, "_r", robot)
         object.__setattr__(self, "_h", hist)
 
@@ -47,7 +47,7 @@ class _TimedRobot:
 class _TimedCall:
     """Forwards everything to an object; times one method."""
 
-    def __init__(self, obj: Any, method: str, hist: HdrHistogram) -> None:
+    def __init__(self, obj: Any, method: str, hist: Histogram) -> None:
         self._obj = obj
         self._fn = getattr(obj, method)
         self._h = hist
@@ -84,7 +84,7 @@ def stage_profile(cell_path: Path, period_s: float, cycles: int = 3000) -> dict[
         LocalPlannerConfig.from_mapping(dict(cell.local_planner)), period_s=period_s
     )
     h = {
-        k: HdrHistogram()
+        k: Histogram(8, 44)
         for k in (
             "kinematics",
             "distances_rows",
@@ -144,7 +144,7 @@ def stage_profile(cell_path: Path, period_s: float, cycles: int = 3000) -> dict[
             for i in range(lp.n):
                 if out.done_seq[i]:
                     _new_plan(lp, i, homes, offset, at_goal, seq, h, instrument)
-    result["stages_us"] = {k: v.summary_us() for k, v in h.items()}
+    result["stages_us"] = {k: v.summary_us(MIN_FIELDS, ndigits=3) for k, v in h.items()}
     return result
 
 
@@ -155,7 +155,7 @@ def _new_plan(
     offset: Any,
     at_goal: list[bool],
     seq: list[int],
-    h: dict[str, HdrHistogram],
+    h: dict[str, Histogram],
     instrument: bool,
 ) -> None:
     """Robot i's next RM plan: home ↔ home + offset, from its commanded state."""
@@ -172,7 +172,7 @@ def _new_plan(
         )
 
 
-def _wrap(obj: Any, name: str, hist: HdrHistogram) -> Any:
+def _wrap(obj: Any, name: str, hist: Histogram) -> Any:
     fn = getattr(obj, name)
 
     def timed(*a: Any, **kw: Any) -> Any:

@@ -47,7 +47,7 @@ import statistics
 from pathlib import Path
 from typing import Any
 
-from .hist import HdrHistogram
+from multiflex_core.histogram import MIN_FIELDS, Histogram
 
 __all__ = ["ONE_LINE_KEYS", "build_report", "check_invariants", "write_plots", "write_report"]
 
@@ -70,12 +70,12 @@ def _r(x: Any, nd: int = 1) -> Any:
     return x
 
 
-def _merge_hists(docs: list[dict[str, Any] | None]) -> HdrHistogram | None:
-    out: HdrHistogram | None = None
+def _merge_hists(docs: list[dict[str, Any] | None]) -> Histogram | None:
+    out: Histogram | None = None
     for d in docs:
         if not d:
             continue
-        h = HdrHistogram.from_dict(d)
+        h = Histogram.from_dict(d)
         if out is None:
             out = h
         else:
@@ -151,7 +151,7 @@ def build_report(c: dict[str, Any], rss_warmup_s: float = 10.0) -> dict[str, Any
     growth = _rss_growth(obs.samples, rss_warmup_s)
     jobs = obs.jobs
     done = [j for j in jobs if j["state"] == "succeeded"]
-    plan_lat = obs.plan_latency.summary_us()
+    plan_lat = obs.plan_latency.summary_us(MIN_FIELDS, ndigits=3)
     min_sep = [j["min_separation_m"] for j in jobs if j.get("min_separation_m") is not None]
     if math.isfinite(obs.monitor_min_sep):
         min_sep.append(obs.monitor_min_sep)
@@ -353,7 +353,7 @@ def write_plots(out_dir: Path, report: dict[str, Any]) -> list[Path]:
             hd = d.get(key)
             if not hd or not hd.get("n"):
                 continue
-            e, cnt = HdrHistogram.from_dict(hd).edges_counts_us()
+            e, cnt = Histogram.from_dict(hd).edges_counts_us()
             if key == "jitter_hist":
                 e = [max(x, 0.1) for x in e]
             ax.stairs(cnt, e, label=r, lw=1.2)

@@ -57,7 +57,7 @@ from typing import Any
 
 import numpy as np
 
-from .hist import HdrHistogram
+from multiflex_core.histogram import Histogram
 
 __all__ = ["SoakConfig", "SoakRunner", "SoakStartError", "read_proc"]
 
@@ -172,7 +172,7 @@ class _Observed:
     plans_sent: int = 0
     events: dict[str, int] = field(default_factory=dict)
     faults: deque[dict[str, Any]] = field(default_factory=lambda: deque(maxlen=200))
-    plan_latency: HdrHistogram = field(default_factory=HdrHistogram)
+    plan_latency: Histogram = field(default_factory=lambda: Histogram(8, 44))
     plan_latency_negative: int = 0
     plans_seen: int = 0
     monitor_min_sep: float = math.inf

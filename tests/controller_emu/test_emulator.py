@@ -21,7 +21,6 @@ import pytest
 from controller_emu.controller import ControllerConfig, ControllerLogic, FaultInjection
 from controller_emu.description import DEFAULT_DESCRIPTION, load_plant_params
 from controller_emu.emulator import ControllerEmulator
-from controller_emu.histogram import LogHistogram
 from controller_emu.link import ControllerLink
 from multiflex_core.clock import MonotonicClock
 from multiflex_core.errors import ConfigError
@@ -337,24 +336,6 @@ def test_config_validation() -> None:
         FaultInjection(loss_p=1.5)
     with pytest.raises(ConfigError, match="outside the joint limits"):
         ControllerLogic(ControllerConfig(), PARAMS, Q_MAX + 0.1)
-
-
-def test_histogram_is_fixed_size_and_quantiles_are_close() -> None:
-    hist = LogHistogram(lo=1e-6, hi=10.0, bins_per_decade=20)
-    size = len(hist.counts)
-    rng = np.random.default_rng(0)
-    xs = rng.lognormal(np.log(0.004), 0.3, 20000)
-    for x in xs:
-        hist.add(float(x))
-    hist.add(-1.0)
-    hist.add(1e9)
-    assert len(hist.counts) == size and hist.n == 20002
-    assert hist.quantile(0.5) == pytest.approx(np.median(xs), rel=0.13)
-    assert hist.max == 1e9 and hist.min == 0.0
-    s = hist.summary()
-    assert s["n"] == 20002 and s["p50"] == pytest.approx(4000, rel=0.13)
-    hist.reset()
-    assert hist.n == 0 and hist.summary() == {"n": 0}
 
 
 def test_description_loader_reads_the_repo_viper650() -> None:

@@ -55,7 +55,7 @@ RSS_LIMIT_MB = 25.0
 def test_histogram_is_fixed_size_and_accurate() -> None:
     import numpy as np
 
-    from services.soak.hist import HdrHistogram
+    from multiflex_core.histogram import Histogram as HdrHistogram
 
     rng = np.random.default_rng(5)
     x = np.concatenate([rng.lognormal(np.log(4e-3), 0.05, 50_000), rng.exponential(2e-4, 5_000)])
