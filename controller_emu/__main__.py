@@ -25,6 +25,7 @@ from types import FrameType
 import numpy as np
 
 from multiflex_core.clock import MonotonicClock
+from multiflex_core.cpus import cpus_from_spec
 from multiflex_core.errors import ConfigError
 
 from .controller import LOOPBACK, ControllerConfig, FaultInjection
@@ -157,24 +158,11 @@ def apply_cpus(spec: str) -> list[int] | None:
     """
     if not hasattr(os, "sched_setaffinity"):  # pragma: no cover - not Linux
         return None
-    allowed = sorted(os.sched_getaffinity(0))
-    spec = spec.strip().lower()
-    if spec == "all":
+    cpus = cpus_from_spec(spec, os.sched_getaffinity(0))
+    if cpus is None:
         return None
-    if spec == "auto":
-        if len(allowed) < 2:
-            return None
-        cpus = allowed[:-1]
-    else:
-        try:
-            cpus = sorted({int(x) for x in spec.split(",") if x.strip()})
-        except ValueError:
-            raise ConfigError("--cpus", f"not a CPU list: {spec!r} (e.g. 0 or 0,1)") from None
-        bad = [c for c in cpus if c not in allowed]
-        if not cpus or bad:
-            raise ConfigError("--cpus", f"CPUs {bad or spec} not available (allowed {allowed})")
     os.sched_setaffinity(0, cpus)
-    return cpus
+    return list(cpus)
 
 
 def make_emulator(args: argparse.Namespace) -> ControllerEmulator:

@@ -29,6 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
+from multiflex_core.cpus import split_cpus
 from multiflex_core.errors import ConfigError, MultiflexError
 
 log = logging.getLogger("services.local_planner")
@@ -218,8 +219,9 @@ def _split_cpus(loop_cpu: int | None) -> None:
         return
     try:
         allowed = os.sched_getaffinity(0)
-        others = allowed - {loop_cpu}
-        if loop_cpu not in allowed:
+        try:
+            others = split_cpus(allowed, loop_cpu).others
+        except ConfigError:
             log.warning("CPU %d is not available to this process (allowed %s)", loop_cpu, allowed)
             return
         if others:
@@ -260,8 +262,7 @@ def _main(args: argparse.Namespace) -> int:
     rt_on = not args.no_rt
     cpu = args.cpu
     if cpu is None and rt_on:
-        allowed = sorted(os.sched_getaffinity(0))
-        cpu = allowed[-1] if len(allowed) >= 2 else None
+        cpu = split_cpus(os.sched_getaffinity(0)).loop
     if not rt_on:
         cpu = None
     _split_cpus(cpu)  # before Zenoh / numba threads exist, so they inherit it
