@@ -3,7 +3,10 @@
 It starts the processes of a manifest in order, waits for each to be *ready*,
 watches exit codes and Zenoh liveliness, restarts with exponential backoff, and
 stops everything in reverse order. It imports no service code: children are
-command lines (``{python} -m services.planner …``).
+command lines (``{python} -m services.planner …``). It imports only the core
+(``multiflex_core``: errors, key expressions, cell files) and the shared
+infrastructure floor below the services (``services.common``: the Zenoh bridge of its
+hub session and liveliness watch); ``tests/test_architecture.py`` holds it to that.
 
 Manifest (TOML; ``deploy/manifest.toml`` is the default)
 --------------------------------------------------------
@@ -509,7 +512,7 @@ class Supervisor:
         Returns:
             ``(session, hub_port or None, child_config_path)``.
         """
-        from services.common import bridge as br  # infrastructure, not a service
+        from services.common import bridge as br  # the infrastructure floor, not a service
 
         base_cfg = br.load_config(zenoh_base)
         mode = json.loads(base_cfg.get_json("mode") or '"peer"')
