@@ -182,3 +182,26 @@ def test_monitor_port_in_the_cell(cell: CellConfig) -> None:
     for bad, match in ((47001, "udp_port"), ("x", "port number"), (70000, "port number")):
         with pytest.raises(ConfigError, match=match):
             parse_cell({**base, "monitor": {"port": bad}})
+
+
+def test_emulator_flag_and_cell_wire_the_copies(tmp_path: Path, cell: CellConfig) -> None:
+    from controller_emu.__main__ import build_parser, make_emulator
+
+    path = tmp_path / "cell.toml"
+    for argv, want in (
+        ([], (LOOPBACK, cell.monitor_port)),  # from the cell's [monitor] port
+        (["--monitor-port", "40123"], (LOOPBACK, 40123)),
+        (["--monitor-port", "0"], None),  # none
+    ):
+        args = build_parser().parse_args(
+            ["--cell", str(path), "--robot", "r1", "--port", "0", *argv]
+        )
+        emu = make_emulator(args)
+        try:
+            assert emu.monitor_addr == want
+        finally:
+            emu.stop()
+    with pytest.raises(ConfigError, match="--monitor-port"):
+        make_emulator(
+            build_parser().parse_args(["--robot", "r1", "--port", "0", "--monitor-port", "70000"])
+        )
