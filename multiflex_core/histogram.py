@@ -18,7 +18,7 @@ the default ``b = 5``, ``max_bits = 45`` (the RT loop's) has 672 buckets up to 9
 ``b = 8``, ``max_bits = 44`` (the soak's) 4,864 up to 4.9 h.
 
 ``add`` costs about 0.5 µs in CPython and allocates nothing but small ints (the
-``hdrhistogram`` package's ``record_value`` costs several times that:
+``hdrhistogram`` package's ``record_value`` costs about three times that:
 ``tests/bench/bench_histogram.py`` prints both). Counts are a list (``add`` on a list is
 cheapest) or, with ``array=True``, an int64 array for run totals that only ever merge
 windows.
