@@ -615,7 +615,9 @@ class SimRecorder:
         self._min_clr = math.inf
         self._reactive = _Intervals()
         self._reserved = _Intervals()
-        self._res_obj: dict[str, int] = {}
+        # the reservation array last seen, kept alive: compared by identity (an id() of a
+        # freed array can be reused by the next one, which then went unnoticed)
+        self._res_obj: dict[str, Any] = {}
         self._t = 0.0
         self._next_state = 0.0
         self._next_tel = 0.0
@@ -652,10 +654,10 @@ class SimRecorder:
             if res is None:
                 self._reserved.set(r, False, t)
                 self._res_obj.pop(r, None)
-            elif self._res_obj.get(r) != id(res):
+            elif self._res_obj.get(r) is not res:
                 self._reserved.set(r, False, t)
                 self._reserved.set(r, True, t, [float(np.count_nonzero(res))])
-                self._res_obj[r] = id(res)
+                self._res_obj[r] = res
         if self.rec is not None:
             for c in cmds:
                 self._write_plan(c, t)
@@ -671,25 +673,11 @@ class SimRecorder:
             self._orig_on_done(robot, seq, t, outcome)
 
     def _write_plan(self, c: Any, t: float) -> None:
-        from multiflex_core.tasks import SubtaskType as CoreType
-
         assert self.rec is not None
         r = c.robot
         self._plan_seq[r] = int(c.seq)
         try:
-            msg = m.PlanMsg(
-                robot=r,
-                seq=int(c.seq),
-                job_id=self.job_id,
-                task_id=str(c.task_id)[: m.MAX_ID_LEN],
-                subtask_index=max(0, int(c.subtask_index)),
-                subtask=m.SubtaskType(CoreType(int(c.kind)).label),
-                path=np.ascontiguousarray(c.path, dtype=np.float64).reshape(-1, 6),
-                speed_scale=min(1.0, max(1e-6, float(c.speed_scale))),
-                duration_s=max(0.0, float(c.duration_s)),
-                holding=self._holding[r],
-                reactive=bool(c.reactive),
-            )
+            msg = m.plan_msg(c, seq=int(c.seq), job_id=self.job_id, holding=self._holding[r])
         except ProtocolError as exc:
             log.warning("plan of %s not recordable: %s", r, exc)
             return
