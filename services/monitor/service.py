@@ -162,7 +162,9 @@ class CellMonitor:
         self._transport: asyncio.DatagramTransport | None = None
         self.udp_port: int | None = None
         """The bound port of the state copies (None: relayed states)."""
-        self.q = np.zeros((n, 6))
+        self.nq = [r.nq for r in self.monitor.robots]
+        self.q = np.zeros((n, max(self.nq)))
+        """Measured joints [rad], robot ``i``'s in its first ``nq[i]`` columns."""
         self.reactive = np.ones(n, dtype=bool)
         self.holding = np.zeros(n, dtype=bool)
         self._t_state = np.full(n, -math.inf)
@@ -238,7 +240,10 @@ class CellMonitor:
             i = self._index.get(msg.robot)
             if i is None:
                 continue
-            self.q[i] = msg.q
+            if len(msg.q) != self.nq[i]:
+                self._bad(item.key, ValueError(f"{len(msg.q)} joints, robot has {self.nq[i]}"))
+                continue
+            self.q[i, : self.nq[i]] = msg.q
             self._t_state[i] = self.clock.now()
             self._seen[i] = True
             self._fresh = True
@@ -271,13 +276,13 @@ class CellMonitor:
             self._copies[i] = None
             data, t = item
             try:
-                st = dg.decode(data)
+                st = dg.decode(data, nq=self.nq[i])
                 if not isinstance(st, dg.State):
                     raise ProtocolError("State", f"a {type(st).__name__} datagram, not a STATE")
             except ProtocolError as exc:
                 self._bad(f"udp:{self.udp_port} from robot {self.names[i]}", exc)
                 continue
-            self.q[i] = st.q
+            self.q[i, : self.nq[i]] = st.q
             self._t_state[i] = t
             self._seen[i] = True
             self._fresh = True
@@ -350,10 +355,10 @@ class CellMonitor:
         best, name = math.inf, ""
         for i in range(len(robots)):
             ai = np.flatnonzero(np.asarray(robots[i].capsule_active, dtype=bool))
-            ci = robots[i].capsules(q[i])
+            ci = robots[i].capsules(q[i][: robots[i].nq])
             for j in range(i + 1, len(robots)):
                 aj = np.flatnonzero(np.asarray(robots[j].capsule_active, dtype=bool))
-                cj = robots[j].capsules(q[j])
+                cj = robots[j].capsules(q[j][: robots[j].nq])
                 na, nb = ai.size, aj.size
                 d, _, _ = capsule_capsule(
                     np.repeat(ci[ai, 0], nb, axis=0),
@@ -383,7 +388,7 @@ class CellMonitor:
         for i, r in enumerate(self.monitor.robots):
             if not reactive[i] or ns + nb == 0:
                 continue
-            caps = r.capsules(q[i])
+            caps = r.capsules(q[i][: r.nq])
             rad = np.asarray(r.capsule_radius)
             nc = caps.shape[0]
             d = np.full((nc, ns + nb), math.inf)

@@ -205,3 +205,28 @@ def test_emulator_flag_and_cell_wire_the_copies(tmp_path: Path, cell: CellConfig
         make_emulator(
             build_parser().parse_args(["--robot", "r1", "--port", "0", "--monitor-port", "70000"])
         )
+
+
+def test_a_six_and_a_seven_axis_arm(tmp_path: Path) -> None:
+    """The mixed cell (Viper 650 + Panda): each robot's copy is decoded with its own joint
+    count; a copy with the other count is refused."""
+    mixed = load_cell(
+        cell_with_free_ports(REPO / "deploy" / "cells" / "mixed.toml", tmp_path / "c.toml")
+    )
+    mon = CellMonitor(mixed, bridge=None, clock=MonotonicClock(), config=MonitorConfig(udp_port=0))  # type: ignore[arg-type]
+    nq = [r.nq for r in mon.monitor.robots]
+    assert sorted(nq) == [6, 7] and mon.q.shape == (2, 7)
+    q = [r.home_q() for r in mixed.robots]
+    addr = [(LOOPBACK, r.udp_port) for r in mixed.robots]
+    counters = [0] * len(dg.COUNTER_NAMES)
+    for i in range(2):
+        mon.on_datagram(
+            dg.encode_state(1, 1, 0, 0, 0.0, q[i], np.zeros(nq[i]), 0, 0, counters), addr[i], 1.0
+        )
+    assert mon.sample(1.0)
+    for i in range(2):
+        np.testing.assert_allclose(mon.q[i, : nq[i]], q[i])
+    assert mon.monitor.samples == 1 and mon.counters["bad_messages"] == 0
+    wrong = dg.encode_state(1, 2, 0, 0, 0.0, q[1 - nq.index(7)], np.zeros(6), 0, 0, counters)
+    mon.on_datagram(wrong, addr[nq.index(7)], 1.1)  # six joints from the seven-axis arm
+    assert not mon.sample(1.1) and mon.counters["bad_messages"] == 1
