@@ -17,6 +17,7 @@ venv: $(STAMP)
 
 test: $(STAMP)
 	$(PY) -m ruff check multiflex_core services controller_emu deploy tests
+	$(PY) -m mypy
 	$(PY) -m pytest -q tests
 
 test-fast: $(STAMP)

@@ -142,7 +142,8 @@ class RobotSpec:
 
     def home_q(self) -> NDArray[np.float64]:
         """Home configuration [rad], shape (nq,)."""
-        return np.radians(np.asarray(self.home_deg, dtype=float))
+        q: NDArray[np.float64] = np.radians(np.asarray(self.home_deg, dtype=float))
+        return q
 
 
 @dataclass(frozen=True, slots=True)
