@@ -25,6 +25,7 @@ from types import FrameType
 import numpy as np
 
 from multiflex_core.clock import MonotonicClock
+from multiflex_core.cpus import cpus_from_spec
 from multiflex_core.errors import ConfigError
 
 from .controller import LOOPBACK, ControllerConfig, FaultInjection
@@ -71,6 +72,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--peer-port", type=int, default=0, help="the only client port accepted (0 = any)"
+    )
+    p.add_argument(
+        "--monitor-port",
+        type=int,
+        help="send a copy of every STATE datagram to this UDP port on 127.0.0.1 (the cell "
+        "monitor; 0 = none; default: the cell's [monitor] port, else none)",
     )
     p.add_argument(
         "--watchdog-periods",
@@ -163,24 +170,11 @@ def apply_cpus(spec: str) -> list[int] | None:
     """
     if not hasattr(os, "sched_setaffinity"):  # pragma: no cover - not Linux
         return None
-    allowed = sorted(os.sched_getaffinity(0))
-    spec = spec.strip().lower()
-    if spec == "all":
+    cpus = cpus_from_spec(spec, os.sched_getaffinity(0))
+    if cpus is None:
         return None
-    if spec == "auto":
-        if len(allowed) < 2:
-            return None
-        cpus = allowed[:-1]
-    else:
-        try:
-            cpus = sorted({int(x) for x in spec.split(",") if x.strip()})
-        except ValueError:
-            raise ConfigError("--cpus", f"not a CPU list: {spec!r} (e.g. 0 or 0,1)") from None
-        bad = [c for c in cpus if c not in allowed]
-        if not cpus or bad:
-            raise ConfigError("--cpus", f"CPUs {bad or spec} not available (allowed {allowed})")
     os.sched_setaffinity(0, cpus)
-    return cpus
+    return list(cpus)
 
 
 def make_emulator(args: argparse.Namespace) -> ControllerEmulator:
@@ -192,6 +186,7 @@ def make_emulator(args: argparse.Namespace) -> ControllerEmulator:
         args.home_deg,
     )
     watchdog, pacing = args.watchdog_periods, args.pacing
+    monitor_port = args.monitor_port
     if args.cell is not None:
         from multiflex_core.cell import load_cell
 
@@ -205,10 +200,13 @@ def make_emulator(args: argparse.Namespace) -> ControllerEmulator:
         home_deg = list(spec.home_deg) if home_deg is None else home_deg
         if period_ms is None and "period_ms" in cell.local_planner:
             period_ms = float(cell.local_planner["period_ms"])
+        monitor_port = cell.monitor_port if monitor_port is None else monitor_port
     if port is None:
         raise ConfigError("--port", "give --port or --cell with the robot's controller port")
     if not 0 <= port <= 65535:
         raise ConfigError("--port", f"not a UDP port: {port}")
+    if monitor_port is not None and not 0 <= monitor_port <= 65535:
+        raise ConfigError("--monitor-port", f"not a UDP port: {monitor_port}")
     period_ms = 4.0 if period_ms is None else period_ms
     description = DEFAULT_DESCRIPTION if description is None else description
     params = load_plant_params(
@@ -247,6 +245,7 @@ def make_emulator(args: argparse.Namespace) -> ControllerEmulator:
         clock=MonotonicClock(spin_s=max(args.spin_us, 0.0) * 1e-6),
         rt_priority=args.rt_priority,
         pacing=pacing or "loop",
+        monitor_port=monitor_port or None,
     )
 
 
@@ -281,6 +280,12 @@ def main(argv: list[str] | None = None) -> int:
         args.robot or "-", LOOPBACK, emu.port, emu.cfg.period_s * 1e3, emu.cfg.watchdog_periods,
         emu.pacing,
     )  # fmt: skip
+    if emu.monitor_addr is not None:
+        log.info(
+            "controller %s: state copies to the cell monitor at %s:%d",
+            args.robot or "-",
+            *emu.monitor_addr,
+        )
     rc = 0
     while not stop.is_set():
         now = clock.now()

@@ -10,8 +10,10 @@ Loop (absolute deadlines ``t_k = t_0 + k·T`` on a :class:`~multiflex_core.clock
    period (watchdog, plant step, STATE to the peer), ``k += 1``.
 
 A tick later than one whole period counts an overrun; the plant still advances
-by the elapsed periods (up to 10) so its motion stays in physical time. The
-thread optionally runs SCHED_FIFO (``rt_priority``, below the RT loop's); if the
+by the elapsed periods (up to 10) so its motion stays in physical time. With a
+``monitor_port``, a copy of every STATE datagram also goes to ``127.0.0.1:monitor_port``
+(the independent cell monitor; sent from the same socket, so the monitor knows the robot
+by the sender's port). The thread optionally runs SCHED_FIFO (``rt_priority``, below the RT loop's); if the
 OS refuses, a warning is logged and it runs at normal priority. An unexpected
 exception in the loop becomes FAULT (robot brakes and holds), is counted and
 logged at a limited rate; the loop keeps running.
@@ -40,12 +42,12 @@ from numpy.typing import ArrayLike, NDArray
 
 from multiflex_core.clock import Clock, MonotonicClock
 from multiflex_core.errors import ConfigError, ProtocolError
+from multiflex_core.histogram import FULL_FIELDS, Histogram
 from multiflex_core.plant import PlantParams
 from multiflex_core.protocol import datagram as dg
 from multiflex_core.protocol.datagram import ControllerCounters, ControllerStatus, Fault
 
 from .controller import LOOPBACK, ControllerConfig, ControllerLogic, FaultInjection
-from .histogram import LogHistogram
 
 __all__ = ["PACINGS", "ControllerEmulator", "PacingCounters"]
 
@@ -90,6 +92,8 @@ class ControllerEmulator:
         rt_priority: SCHED_FIFO priority of the loop thread (None: normal scheduling).
         pacing: ``"loop"`` (the client runs on its own clock) or ``"controller"`` (each
             STATE is the client's trigger; answers are counted, :attr:`pacing_counters`).
+        monitor_port: UDP port on 127.0.0.1 that gets a copy of every STATE datagram (the
+            cell monitor; None: no copies).
     """
 
     def __init__(
@@ -102,6 +106,7 @@ class ControllerEmulator:
         clock: Clock | None = None,
         rt_priority: int | None = None,
         pacing: str = "loop",
+        monitor_port: int | None = None,
     ) -> None:
         if pacing not in PACINGS:
             raise ConfigError(
@@ -111,7 +116,7 @@ class ControllerEmulator:
         self.pacing = pacing
         self._paced = pacing == "controller"
         self.pacing_counters = PacingCounters()
-        self.answer_latency = LogHistogram(lo=1e-6, hi=10.0, bins_per_decade=20)
+        self.answer_latency = Histogram()
         """Controller pacing: STATE sent → its answer received [s]."""
         self._state_t = -1.0  # stamp of the newest STATE sent (controller pacing)
         self._state_sent_at = 0.0
@@ -121,11 +126,13 @@ class ControllerEmulator:
         self.logic = ControllerLogic(cfg, params, q_home, injection)
         self.clock: Clock = clock if clock is not None else MonotonicClock()
         self.rt_priority = rt_priority
-        self.wake_late = LogHistogram(lo=1e-6, hi=10.0, bins_per_decade=20)
+        self.wake_late = Histogram()
         """Lateness of each tick behind its deadline [s]."""
         self.overruns = 0
         self.send_errors = 0
         self.loop_errors = 0
+        self.monitor_addr = (LOOPBACK, monitor_port) if monitor_port else None
+        self.monitor_send_errors = 0
         self.rt_enabled = False
         self._lock = threading.Lock()
         self._stop = threading.Event()
@@ -202,12 +209,12 @@ class ControllerEmulator:
         """Counters, status, jitter summaries [µs], overruns (a JSON-able dict)."""
         with self._lock:
             s = self.logic.snapshot()
-            s["wake_late_us"] = self.wake_late.summary()
+            s["wake_late_us"] = self.wake_late.summary_us(FULL_FIELDS)
             if self._paced:
                 s["pacing"] = {
                     "mode": self.pacing,
                     **self.pacing_counters.as_dict(),
-                    "answer_latency_us": self.answer_latency.summary(),
+                    "answer_latency_us": self.answer_latency.summary_us(FULL_FIELDS),
                 }
         s.update(
             robot=self.cfg.robot,
@@ -216,6 +223,8 @@ class ControllerEmulator:
             overruns=self.overruns,
             send_errors=self.send_errors,
             loop_errors=self.loop_errors,
+            monitor_port=self.monitor_addr[1] if self.monitor_addr else None,
+            monitor_send_errors=self.monitor_send_errors,
             rt=self.rt_enabled,
         )
         return s
@@ -248,6 +257,14 @@ class ControllerEmulator:
                 self._sock.sendto(data, addr)
             except OSError:
                 self.send_errors += 1
+
+    def _copy_to_monitor(self, out: tuple[bytes, tuple[str, int]] | None) -> None:
+        if out is None or self.monitor_addr is None:
+            return
+        try:
+            self._sock.sendto(out[0], self.monitor_addr)
+        except OSError:  # the monitor is not the robot's peer: never a send error of the link
+            self.monitor_send_errors += 1
 
     def _drain(self) -> None:
         sock = self._sock
@@ -363,6 +380,7 @@ class ControllerEmulator:
                     if self._paced:
                         self._pace_tick(now, out1 is not None)
                 self._send(out1)
+                self._copy_to_monitor(out1)
                 next_t += T
             except Exception as exc:  # the boundary: never let the loop die
                 self._on_loop_error(exc)
