@@ -552,7 +552,10 @@ def parse_cell(data: Mapping[str, Any], base_dir: Path | None = None, source: st
             f"{source}: [monitor] port", f"expected a port number 0..65535, got {mport!r}"
         )
     if mport and mport in {port for _, port in ports}:
-        raise ConfigError(f"{source}: [monitor] port", f"port {mport} is a robot's controller port")
+        raise ConfigError(
+            f"{source}: [monitor] port",
+            f"port {mport} is a robot's controller port ([robots.controller] port / udp_port)",
+        )
 
     return CellConfig(
         name=name,
