@@ -72,10 +72,7 @@ ALLOWED: dict[tuple[str, str], str] = {
 }
 """Arrows across floors allowed on purpose: (importer prefix, imported prefix) → why."""
 
-KNOWN: dict[tuple[str, str], str] = {
-    ("services/local_planner/__main__.py", "controller_emu.link"): "issue 12: the RT "
-    "service's emu_udp driver replaces controller_emu.link (branch i12-drivers)",
-}
+KNOWN: dict[tuple[str, str], str] = {}
 """Violations another part of issue 12 removes: (file, imported module) → by what."""
 
 
