@@ -41,7 +41,8 @@ class PlanRejected(Exception):
 
 @dataclass(slots=True)
 class InboxCounters:
-    """Counts of the plan inbox (written by Zenoh callback threads)."""
+    """Counts of the plan inbox (written by the thread that runs :meth:`PlanInbox.check`:
+    the service's asyncio thread)."""
 
     offered: int = 0
     accepted: int = 0
