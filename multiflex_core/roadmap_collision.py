@@ -30,7 +30,13 @@ from .voxels import OccupancyIndex, Sweeper, VoxelGrid
 if TYPE_CHECKING:  # pragma: no cover
     from .robot import RobotModel
 
-__all__ = ["clearance_kernel", "fixed_capsules_of", "merge_obstacles", "self_collision_pairs"]
+__all__ = [
+    "certify_segment",
+    "clearance_kernel",
+    "fixed_capsules_of",
+    "merge_obstacles",
+    "self_collision_pairs",
+]
 
 _NO_N = np.empty((0, 0, 3))  # "no normals wanted" for the geometry kernels
 
@@ -430,7 +436,7 @@ class _Collision:
         clear: Callable[[NDArray[np.float64]], NDArray[np.float64]],
         max_refine: int,
     ) -> bool:
-        """Certify ``C(t) > 0`` on the whole segment from samples (t, C), bisecting as needed.
+        """:func:`certify_segment` with ``clear`` applied to this robot's capsules.
 
         Args:
             qa, qb: segment ends; t: (S,) sorted sample parameters incl. 0 and 1; C: clearances.
@@ -438,35 +444,7 @@ class _Collision:
             clear: clearance of a batch of capsule sets (same selection as C).
             max_refine: bisection depth.
         """
-        if np.any(C <= 0.0):
-            return False
-        c0 = C[:-1]
-        c1 = C[1:]
-        t0 = t[:-1]
-        t1 = t[1:]
-        bad = 0.5 * (c0 + c1 - disp * (t1 - t0)) <= 0.0
-        if not bad.any():
-            return True
-        # bisect every failing interval, one level at a time (one batched FK + clearance each)
-        c0, c1, t0, t1 = c0[bad], c1[bad], t0[bad], t1[bad]
-        dq = qb - qa
-        for _ in range(max_refine):
-            tm = 0.5 * (t0 + t1)
-            cm = clear(self.fk(qa + tm[:, None] * dq))
-            if np.any(cm <= 0.0):
-                return False
-            half = disp * (tm - t0)
-            bl = 0.5 * (c0 + cm - half) <= 0.0
-            br = 0.5 * (cm + c1 - half) <= 0.0
-            if not (bl.any() or br.any()):
-                return True
-            c0, c1, t0, t1 = (
-                np.concatenate([c0[bl], cm[br]]),
-                np.concatenate([cm[bl], c1[br]]),
-                np.concatenate([t0[bl], tm[br]]),
-                np.concatenate([tm[bl], t1[br]]),
-            )
-        return False
+        return certify_segment(qa, qb, t, C, disp, lambda Q: clear(self.fk(Q)), max_refine)
 
     # ---- online (current holding state)
     def online_sel(self) -> tuple[NDArray[np.bool_], NDArray[np.float64]]:
@@ -515,3 +493,57 @@ class _Collision:
         return self.certify(
             qa, qb, t, C, disp, lambda cp: self.clearance(cp, sel, margin), max_refine
         )
+
+
+def certify_segment(
+    qa: NDArray[np.float64],
+    qb: NDArray[np.float64],
+    t: NDArray[np.float64],
+    C: NDArray[np.float64],
+    disp: float,
+    clearance_of_q: Callable[[NDArray[np.float64]], NDArray[np.float64]],
+    max_refine: int,
+) -> bool:
+    """Certify ``C(t) > 0`` on the whole joint segment qa → qb from samples (t, C).
+
+    The clearance is 1-Lipschitz in the point displacement (module docstring of
+    :mod:`multiflex_core.roadmap`, step 3): between samples with displacement bound δ_i it
+    stays above ``(C_i + C_{i+1} − δ_i) / 2``; an interval whose bound is not positive is
+    bisected, every failing interval one level at a time (one batched clearance call each),
+    up to ``max_refine`` levels. The roadmap build and the motion bench share this rule.
+
+    Args:
+        qa, qb: segment ends (nq,); t: (S,) sorted sample parameters incl. 0 and 1;
+            C: (S,) clearances at them [m].
+        disp: displacement bound of the whole segment [m].
+        clearance_of_q: (K, nq) configurations → (K,) clearances [m].
+        max_refine: bisection depth.
+    """
+    if np.any(C <= 0.0):
+        return False
+    c0 = C[:-1]
+    c1 = C[1:]
+    t0 = t[:-1]
+    t1 = t[1:]
+    bad = 0.5 * (c0 + c1 - disp * (t1 - t0)) <= 0.0
+    if not bad.any():
+        return True
+    c0, c1, t0, t1 = c0[bad], c1[bad], t0[bad], t1[bad]
+    dq = qb - qa
+    for _ in range(max_refine):
+        tm = 0.5 * (t0 + t1)
+        cm = clearance_of_q(qa + tm[:, None] * dq)
+        if np.any(cm <= 0.0):
+            return False
+        half = disp * (tm - t0)
+        bl = 0.5 * (c0 + cm - half) <= 0.0
+        br = 0.5 * (cm + c1 - half) <= 0.0
+        if not (bl.any() or br.any()):
+            return True
+        c0, c1, t0, t1 = (
+            np.concatenate([c0[bl], cm[br]]),
+            np.concatenate([cm[bl], c1[br]]),
+            np.concatenate([t0[bl], tm[br]]),
+            np.concatenate([tm[bl], t1[br]]),
+        )
+    return False

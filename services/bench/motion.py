@@ -82,7 +82,8 @@ from numpy.typing import NDArray
 
 # the roadmap's own clearance kernel (static obstacles with a margin, self-collision pairs);
 # the other robot's capsules go through it as static capsules with their own margin
-from multiflex_core.roadmap import clearance_kernel as _roadmap_clearance_kernel
+from multiflex_core.roadmap_collision import certify_segment
+from multiflex_core.roadmap_collision import clearance_kernel as _roadmap_clearance_kernel
 
 if TYPE_CHECKING:  # pragma: no cover
     from multiflex_core.cell import CellConfig
@@ -266,30 +267,7 @@ class ExactChecker:
         t = np.arange(n + 1, dtype=np.float64) / n
         dq = qb - qa
         C = self.clearance(qa + t[:, None] * dq)
-        if np.any(C <= 0.0):
-            return False
-        c0, c1, t0, t1 = C[:-1], C[1:], t[:-1], t[1:]
-        bad = 0.5 * (c0 + c1 - disp * (t1 - t0)) <= 0.0
-        if not bad.any():
-            return True
-        c0, c1, t0, t1 = c0[bad], c1[bad], t0[bad], t1[bad]
-        for _ in range(self.max_refine):
-            tm = 0.5 * (t0 + t1)
-            cm = self.clearance(qa + tm[:, None] * dq)
-            if np.any(cm <= 0.0):
-                return False
-            half = disp * (tm - t0)
-            bl = 0.5 * (c0 + cm - half) <= 0.0
-            br = 0.5 * (cm + c1 - half) <= 0.0
-            if not (bl.any() or br.any()):
-                return True
-            c0, c1, t0, t1 = (
-                np.concatenate([c0[bl], cm[br]]),
-                np.concatenate([cm[bl], c1[br]]),
-                np.concatenate([t0[bl], tm[br]]),
-                np.concatenate([tm[bl], t1[br]]),
-            )
-        return False
+        return certify_segment(qa, qb, t, C, disp, self.clearance, self.max_refine)
 
     def path_valid(self, path: NDArray[np.float64]) -> bool:
         """Every waypoint valid and every segment certified."""
