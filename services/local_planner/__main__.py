@@ -31,6 +31,8 @@ import sys
 from dataclasses import replace
 from pathlib import Path
 
+import numpy as np
+
 from multiflex_core.cpus import split_cpus
 from multiflex_core.errors import ConfigError, MultiflexError
 
@@ -333,7 +335,7 @@ def _main(args: argparse.Namespace) -> int:
             drivers,
             clock,
             rt_cfg,
-            initial_q=[r.home_q() for r in cell.robots],
+            initial_q=np.array([r.home_q() for r in cell.robots]),
         )
         overrides = merge_overrides(
             {"connect/endpoints": list(args.connect)} if args.connect else None,

@@ -78,7 +78,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from numpy.typing import ArrayLike
+from numpy.typing import NDArray
 
 from multiflex_core.clock import Clock
 from multiflex_core.errors import ConfigError
@@ -293,7 +293,7 @@ class RTLoop:
         clock: time source; its ``spin_s`` (if any) is the spin tail before each deadline.
         config: loop settings.
         inbox: the plan inbox (default: one built from the planner's robots).
-        initial_q: per robot joint position [rad], robot i's of shape (nq_i,), the planner assumes until a
+        initial_q: per robot joint position [rad] (R, nq) the planner assumes until a
             controller answers (default: the planner's current commanded state).
         hook: test seam, called as ``hook(cycle)`` right after ``update`` (e.g. to slow
             the compute down); its time counts into the ``update`` stage.
@@ -307,7 +307,7 @@ class RTLoop:
         config: RTLoopConfig | None = None,
         *,
         inbox: PlanInbox | None = None,
-        initial_q: Sequence[ArrayLike] | None = None,
+        initial_q: NDArray[np.float64] | None = None,
         hook: Callable[[int], None] | None = None,
     ) -> None:
         cfg = config or RTLoopConfig(period_s=planner.T)
@@ -339,22 +339,17 @@ class RTLoop:
         self.inbox = inbox if inbox is not None else PlanInbox.for_robots(planner.robots, clock)
         self.ring: deque[tuple[Any, ...]] = deque(maxlen=cfg.ring_size)
         self.hook = hook
+        self.inp = LocalPlannerInput.zeros(n)
+        self.out = LocalPlannerOutput.zeros(n)
         self.nq = nq = [len(r.q_min) for r in planner.robots]
         """Joint count of each robot (its model's)."""
-        self.inp = LocalPlannerInput.zeros(n, planner.nq_max)
-        self.out = LocalPlannerOutput.zeros(n, planner.nq_max)
-        # per robot (nq_i,) views of the (R, nq_max) state arrays (made once: no slicing
-        # in the cycle)
-        self._q_in = [self.inp.q[i, : nq[i]] for i in range(n)]
-        self._dq_in = [self.inp.dq[i, : nq[i]] for i in range(n)]
-        self._q_cmd = [self.out.q_cmd[i, : nq[i]] for i in range(n)]
         q0 = (
-            [planner.q[i, : nq[i]].copy() for i in range(n)]
+            planner.q.copy()
             if initial_q is None
             else [np.asarray(initial_q[i], float).reshape(nq[i]) for i in range(n)]
         )
         for i in range(n):
-            self._q_in[i][:] = q0[i]
+            self.inp.q[i] = q0[i]
             planner.resync(i, q0[i])
         # per robot state (plain lists: fast scalar access from Python)
         self.mode = [HardwareMode.CONNECTING] * n
@@ -606,7 +601,7 @@ class RTLoop:
         first near approach (measured: a 27 ms cycle) — ``LocalPlanner.warm_up`` runs them."""
         lp, inp, out = self.lp, self.inp, self.out
         for i in range(self.n):  # the assumed state until the controllers answer
-            lp.resync(i, self._q_in[i])
+            lp.resync(i, inp.q[i])
         lp.warm_up()
         w = _Window()
         clock = self.clock
@@ -614,7 +609,7 @@ class RTLoop:
         for reactive in (True, False):
             for i in range(self.n):
                 r = lp.robots[i]
-                q = np.clip(self._q_in[i], r.q_min, r.q_max)
+                q = np.clip(inp.q[i], r.q_min, r.q_max)
                 goal = np.clip(q + 1e-3, r.q_min, r.q_max)
                 lp.set_plan(i, 0, np.vstack([q, goal]), reactive=reactive)
             for _ in range(cycles):
@@ -623,7 +618,7 @@ class RTLoop:
                 for h in w.hists.values():
                     h.add(clock.now() - t)
         for i in range(self.n):  # the warm-up moved the model: restore the assumed state
-            lp.resync(i, self._q_in[i])
+            lp.resync(i, inp.q[i])
 
     def _main(self) -> None:
         try:
@@ -742,8 +737,8 @@ class RTLoop:
                 dq = st.dq
                 self._meas_q[i] = q
                 self._meas_dq[i] = dq
-                self._q_in[i][:] = q
-                self._dq_in[i][:] = dq
+                inp.q[i] = q
+                inp.dq[i] = dq
             if drivers[i].events:
                 self._driver_events(i, now)
         t1 = clock.now()
@@ -763,7 +758,7 @@ class RTLoop:
         active = HardwareMode.ACTIVE
         for i in range(n):
             if mode[i] == active:
-                drivers[i].write(self._q_cmd[i], t_dl)
+                drivers[i].write(out.q_cmd[i], t_dl)
                 self.setpoints += 1
                 d = out.done_seq[i]
                 if d:
@@ -801,7 +796,7 @@ class RTLoop:
         events = self.drivers[i].events
         for kind, a, b in events:
             if kind == DriverEvent.SYNCED:
-                self.lp.resync(i, self._q_in[i], self._dq_in[i])
+                self.lp.resync(i, self.inp.q[i], self.inp.dq[i])
                 self.resyncs += 1
                 self.mode[i] = HardwareMode.ACTIVE
                 self._waiting[i] = False
@@ -842,7 +837,7 @@ class RTLoop:
 
     def _hold_at_measured(self, i: int) -> None:
         """Drop robot i's plan; its commanded state becomes the measured one (hold)."""
-        self.lp.resync(i, self._q_in[i], self._dq_in[i])
+        self.lp.resync(i, self.inp.q[i], self.inp.dq[i])
         self._waiting[i] = False
 
     def _event(self, i: int, kind: EventKind, now: float, code: Detail, a: float, b: float) -> None:

@@ -98,16 +98,10 @@ def _spawn(args: list[str], log: Path) -> subprocess.Popen[bytes]:
         fh.close()
 
 
-@pytest.mark.parametrize(
-    "cell_file",
-    [CELL_FILE, CELL_FILE.parent / "mixed.toml"],
-    ids=["deburr", "viper+panda"],  # six axes twice; six and seven (any nq on the wire)
-)
 def test_local_planner_process_follows_plans_over_zenoh(
-    tmp_path: Path, procs: list[subprocess.Popen[bytes]], cell_file: Path
+    tmp_path: Path, procs: list[subprocess.Popen[bytes]]
 ) -> None:
-    cell = load_cell(cell_file)
-    r_a, r_b = (r.name for r in cell.robots)
+    cell = load_cell(CELL_FILE)
     hub, hub_port = br.open_hub()
     got: dict[str, list[Any]] = {"event": [], "state": [], "telemetry": [], "alive": []}
     lock = threading.Lock()
@@ -160,7 +154,7 @@ def test_local_planner_process_follows_plans_over_zenoh(
                         "-m",
                         "controller_emu",
                         "--cell",
-                        str(cell_file),
+                        str(CELL_FILE),
                         "--robot",
                         r.name,
                         "--port",
@@ -176,7 +170,7 @@ def test_local_planner_process_follows_plans_over_zenoh(
                 )  # fmt: skip
             )
         lp = _spawn(
-            ["-m", "services.local_planner", "--cell", str(cell_file),
+            ["-m", "services.local_planner", "--cell", str(CELL_FILE),
              "--connect", br.loopback_endpoint(hub_port), "--listen", "tcp/127.0.0.1:0",
              "--port", ",".join(f"{r.name}={p}" for r, p in zip(cell.robots, ports, strict=True)),
              "--period-ms", "4", "--telemetry-interval-s", "0.5",
@@ -186,11 +180,11 @@ def test_local_planner_process_follows_plans_over_zenoh(
         procs.append(lp)
         wait(lambda: any(got["alive"]), 90.0, "the local planner's liveliness token")
         wait(
-            lambda: {s.robot for s in got["state"] if s.status == RobotStatus.IDLE} == {r_a, r_b},
+            lambda: {s.robot for s in got["state"] if s.status == RobotStatus.IDLE} == {"r1", "r2"},
             15.0,
             "both robots synced and idle",
         )
-        pub = hub.declare_publisher(keys.robot_plan(cell.name, r_b))
+        pub = hub.declare_publisher(keys.robot_plan(cell.name, "r2"))
         pub.put(b"\x92\x01garbage")
         rej = wait(
             lambda: [
@@ -199,12 +193,10 @@ def test_local_planner_process_follows_plans_over_zenoh(
             10.0,
             "PLAN_REJECTED for the malformed plan",
         )
-        assert rej[0].robot == r_b and rej[0].plan_seq == 0
+        assert rej[0].robot == "r2" and rej[0].plan_seq == 0
         home = cell.robots[1].home_q()
-        step = np.zeros(len(home))
-        step[:6] = np.radians([-20.0, 10.0, -15.0, 0.0, -10.0, 0.0])  # well inside the limits
-        goal = home + step
-        pub.put(PlanMsg(r_b, 1, "job", "t", 0, SubtaskType.RM, np.vstack([home, goal])).encode())
+        goal = home + np.radians([-20.0, 10.0, -15.0, 0.0, -10.0, 0.0])  # well inside the limits
+        pub.put(PlanMsg("r2", 1, "job", "t", 0, SubtaskType.RM, np.vstack([home, goal])).encode())
         wait(
             lambda: [
                 e for e in got["event"] if getattr(e, "kind", None) == EventKind.PLAN_ACCEPTED
@@ -214,27 +206,27 @@ def test_local_planner_process_follows_plans_over_zenoh(
         )
         wait(
             lambda: [
-                s for s in got["state"] if s.robot == r_b and s.status == RobotStatus.EXECUTING
+                s for s in got["state"] if s.robot == "r2" and s.status == RobotStatus.EXECUTING
             ],
             10.0,
-            f"{r_b} executing",
+            "r2 executing",
         )
         done = wait(
             lambda: [e for e in got["event"] if getattr(e, "kind", None) == EventKind.SUBTASK_DONE],
             20.0,
             "SUBTASK_DONE",
         )
-        assert done[0].robot == r_b and done[0].plan_seq == 1
+        assert done[0].robot == "r2" and done[0].plan_seq == 1
         wait(
             lambda: (lambda s: s and s[-1].status == RobotStatus.IDLE and s[-1].progress == 1.0)(
-                [s for s in got["state"] if s.robot == r_b]
+                [s for s in got["state"] if s.robot == "r2"]
             ),
             5.0,
-            f"{r_b} idle at the goal",
+            "r2 idle at the goal",
         )
         with lock:
-            last = [s for s in got["state"] if s.robot == r_b][-1]
-            r1 = [s for s in got["state"] if s.robot == r_a][-1]
+            last = [s for s in got["state"] if s.robot == "r2"][-1]
+            r1 = [s for s in got["state"] if s.robot == "r1"][-1]
             assert not [x for v in got.values() for x in v if isinstance(x, Exception)]
             assert not [e for e in got["event"] if e.kind == EventKind.FAULT]
         assert np.max(np.abs(last.q - goal)) < 0.02  # reactive hold at the goal (rows on)
