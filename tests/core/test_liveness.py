@@ -521,10 +521,8 @@ description = "{desc}"
 base_xyz = [0.0, -0.78, 0.0]
 base_rpy_deg = [0, 0, 90]
 home_deg = [0, -138, 208, 0, 110, 0]
+udp_port = 47103
 priority = 0
-
-[robots.controller]
-port = 47103
 """
     s = s.replace("# ---- static objects", r3 + "\n# ---- static objects", 1)
     return s.replace("n_vertices = 3000", "n_vertices = 1500")

@@ -172,7 +172,7 @@ def test_monitor_port_in_the_cell(cell: CellConfig) -> None:
             {
                 "name": "r1",
                 "description": str(cell.robot("r1").description),
-                "controller": {"port": 47001},
+                "udp_port": 47001,
             }
         ],
     }
