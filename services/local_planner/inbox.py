@@ -41,8 +41,7 @@ class PlanRejected(Exception):
 
 @dataclass(slots=True)
 class InboxCounters:
-    """Counts of the plan inbox (written by the thread that runs :meth:`PlanInbox.check`:
-    the service's asyncio thread)."""
+    """Counts of the plan inbox (written by Zenoh callback threads)."""
 
     offered: int = 0
     accepted: int = 0
