@@ -45,8 +45,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--port",
         type=int,
-        help="UDP port on 127.0.0.1 (0 = any free port; default: the cell's "
-        "[robots.controller] port)",
+        help="UDP port on 127.0.0.1 (0 = any free port; default: the cell's udp_port)",
     )
     p.add_argument(
         "--period-ms",
@@ -80,18 +79,7 @@ def build_parser() -> argparse.ArgumentParser:
         "monitor; 0 = none; default: the cell's [monitor] port, else none)",
     )
     p.add_argument(
-        "--watchdog-periods",
-        type=int,
-        help="missed periods before a protective stop (default: the cell's "
-        "[robots.controller] watchdog_periods, else 3)",
-    )
-    p.add_argument(
-        "--pacing",
-        choices=("loop", "controller"),
-        help="'controller': the STATE sent every period is the client's trigger and each "
-        "setpoint must answer it within the period (KUKA RSI / ABB EGM style; late and "
-        "missing answers are counted); 'loop': the client runs on its own clock "
-        "(default: the cell's [robots.controller] pacing, else loop)",
+        "--watchdog-periods", type=int, default=3, help="missed periods before a protective stop"
     )
     p.add_argument(
         "--limit-tol",
@@ -185,24 +173,20 @@ def make_emulator(args: argparse.Namespace) -> ControllerEmulator:
         args.description,
         args.home_deg,
     )
-    watchdog, pacing = args.watchdog_periods, args.pacing
     monitor_port = args.monitor_port
     if args.cell is not None:
         from multiflex_core.cell import load_cell
 
         cell = load_cell(args.cell)
         spec = cell.robot(args.robot)
-        port = spec.controller.port if port is None else port
-        if watchdog is None:
-            watchdog = spec.controller.watchdog_periods
-        pacing = spec.controller.pacing if pacing is None else pacing
+        port = spec.udp_port if port is None else port
         description = spec.description if description is None else description
         home_deg = list(spec.home_deg) if home_deg is None else home_deg
         if period_ms is None and "period_ms" in cell.local_planner:
             period_ms = float(cell.local_planner["period_ms"])
         monitor_port = cell.monitor_port if monitor_port is None else monitor_port
     if port is None:
-        raise ConfigError("--port", "give --port or --cell with the robot's controller port")
+        raise ConfigError("--port", "give --port or --cell with the robot's udp_port")
     if not 0 <= port <= 65535:
         raise ConfigError("--port", f"not a UDP port: {port}")
     if monitor_port is not None and not 0 <= monitor_port <= 65535:
@@ -223,7 +207,7 @@ def make_emulator(args: argparse.Namespace) -> ControllerEmulator:
     cfg = ControllerConfig(
         robot=args.robot,
         period_s=period_ms * 1e-3,
-        watchdog_periods=3 if watchdog is None else watchdog,
+        watchdog_periods=args.watchdog_periods,
         limit_tol=args.limit_tol,
         peer_host=args.peer,
         peer_port=args.peer_port,
@@ -244,7 +228,6 @@ def make_emulator(args: argparse.Namespace) -> ControllerEmulator:
         injection=injection,
         clock=MonotonicClock(spin_s=max(args.spin_us, 0.0) * 1e-6),
         rt_priority=args.rt_priority,
-        pacing=pacing or "loop",
         monitor_port=monitor_port or None,
     )
 
@@ -276,9 +259,8 @@ def main(argv: list[str] | None = None) -> int:
     next_stats = clock.now() + args.stats_interval_s if args.stats_interval_s > 0 else float("inf")
     emu.start()
     log.info(
-        "controller %s listening on %s:%d, period %.3f ms, watchdog %d periods, %s-paced",
+        "controller %s listening on %s:%d, period %.3f ms, watchdog %d periods",
         args.robot or "-", LOOPBACK, emu.port, emu.cfg.period_s * 1e3, emu.cfg.watchdog_periods,
-        emu.pacing,
     )  # fmt: skip
     if emu.monitor_addr is not None:
         log.info(

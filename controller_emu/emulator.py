@@ -17,15 +17,6 @@ by the sender's port). The thread optionally runs SCHED_FIFO (``rt_priority``, b
 OS refuses, a warning is logged and it runs at normal priority. An unexpected
 exception in the loop becomes FAULT (robot brakes and holds), is counted and
 logged at a limited rate; the loop keeps running.
-
-Controller pacing (``pacing="controller"``, KUKA RSI / ABB EGM style): the STATE sent
-each period is the client's trigger, and every setpoint must answer it within the
-period, echoing the STATE's stamp ``t`` (RSI's IPOC). The emulator counts, per STATE
-sent while a session streams (from its first answer on, status OK): answered in time
-(before the next STATE), ``late`` (an answer echoing an older STATE), ``missing`` (no
-answer before the next STATE), ``unmatched`` (a setpoint echoing no STATE it sent),
-and the answer latency (STATE sent → setpoint received). The clock-paced default
-counts nothing of this.
 """
 
 from __future__ import annotations
@@ -41,38 +32,19 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from multiflex_core.clock import Clock, MonotonicClock
-from multiflex_core.errors import ConfigError, ProtocolError
 from multiflex_core.histogram import FULL_FIELDS, Histogram
 from multiflex_core.plant import PlantParams
-from multiflex_core.protocol import datagram as dg
 from multiflex_core.protocol.datagram import ControllerCounters, ControllerStatus, Fault
 
 from .controller import LOOPBACK, ControllerConfig, ControllerLogic, FaultInjection
 
-__all__ = ["PACINGS", "ControllerEmulator", "PacingCounters"]
+__all__ = ["ControllerEmulator"]
 
 log = logging.getLogger(__name__)
 
 _RECV_BYTES = 2048
 _MAX_CATCH_UP = 10
 _MAX_DRAIN = 256
-PACINGS = ("loop", "controller")
-
-
-class PacingCounters:
-    """Answers to the STATEs of a controller-paced emulator (see the module docstring)."""
-
-    __slots__ = ("states", "on_time", "late", "missing", "unmatched")
-
-    def __init__(self) -> None:
-        self.states = 0
-        self.on_time = 0
-        self.late = 0
-        self.missing = 0
-        self.unmatched = 0
-
-    def as_dict(self) -> dict[str, int]:
-        return {n: getattr(self, n) for n in self.__slots__}
 
 
 class ControllerEmulator:
@@ -90,8 +62,6 @@ class ControllerEmulator:
         injection: receive-side fault injection (tests).
         clock: time source (default :class:`MonotonicClock`).
         rt_priority: SCHED_FIFO priority of the loop thread (None: normal scheduling).
-        pacing: ``"loop"`` (the client runs on its own clock) or ``"controller"`` (each
-            STATE is the client's trigger; answers are counted, :attr:`pacing_counters`).
         monitor_port: UDP port on 127.0.0.1 that gets a copy of every STATE datagram (the
             cell monitor; None: no copies).
     """
@@ -105,24 +75,9 @@ class ControllerEmulator:
         injection: FaultInjection | None = None,
         clock: Clock | None = None,
         rt_priority: int | None = None,
-        pacing: str = "loop",
         monitor_port: int | None = None,
     ) -> None:
-        if pacing not in PACINGS:
-            raise ConfigError(
-                "ControllerEmulator.pacing", f"expected one of {PACINGS}, got {pacing!r}"
-            )
         self.cfg = cfg
-        self.pacing = pacing
-        self._paced = pacing == "controller"
-        self.pacing_counters = PacingCounters()
-        self.answer_latency = Histogram()
-        """Controller pacing: STATE sent → its answer received [s]."""
-        self._state_t = -1.0  # stamp of the newest STATE sent (controller pacing)
-        self._state_sent_at = 0.0
-        self._answered = True
-        self._streaming = False
-        self._pace_session = 0
         self.logic = ControllerLogic(cfg, params, q_home, injection)
         self.clock: Clock = clock if clock is not None else MonotonicClock()
         self.rt_priority = rt_priority
@@ -210,12 +165,6 @@ class ControllerEmulator:
         with self._lock:
             s = self.logic.snapshot()
             s["wake_late_us"] = self.wake_late.summary_us(FULL_FIELDS)
-            if self._paced:
-                s["pacing"] = {
-                    "mode": self.pacing,
-                    **self.pacing_counters.as_dict(),
-                    "answer_latency_us": self.answer_latency.summary_us(FULL_FIELDS),
-                }
         s.update(
             robot=self.cfg.robot,
             port=self.port,
@@ -280,54 +229,10 @@ class ControllerEmulator:
                 self.send_errors += 1
                 continue
             t = clock.now()
-            data = bytes(buf[:n])
             with self._lock:
-                out = logic.on_datagram(data, addr, t)
-                if self._paced:
-                    self._note_answer(data, addr, t)
+                out = logic.on_datagram(bytes(buf[:n]), addr, t)
             if out:
                 self._send(out)
-
-    def _note_answer(self, data: bytes, addr: tuple[str, int], t: float) -> None:
-        """Controller pacing: classify a setpoint by the STATE stamp it echoes."""
-        logic = self.logic
-        if addr != logic.peer or not logic.session:
-            return
-        try:
-            msg = dg.decode(data)
-        except ProtocolError:
-            return
-        if not isinstance(msg, dg.Setpoint) or msg.session != logic.session:
-            return
-        c = self.pacing_counters
-        if msg.t == self._state_t:
-            if not self._answered:
-                self._answered = True
-                self._streaming = True
-                c.on_time += 1
-                self.answer_latency.add(t - self._state_sent_at)
-            else:
-                c.unmatched += 1  # a second answer to the same STATE
-        elif 0.0 <= msg.t < self._state_t:
-            c.late += 1
-        else:
-            c.unmatched += 1
-
-    def _pace_tick(self, now: float, sent: bool) -> None:
-        """Controller pacing, at each tick (under the lock): the previous STATE's answer."""
-        logic = self.logic
-        if logic.session != self._pace_session:  # a new session streams from its first answer
-            self._pace_session = logic.session
-            self._streaming = False
-            self._answered = True
-        c = self.pacing_counters
-        if not self._answered and self._streaming and logic.status == ControllerStatus.OK:
-            c.missing += 1
-        if sent:
-            c.states += 1
-            self._state_t = now  # logic.tick(now) stamps its STATE with now
-            self._state_sent_at = now
-            self._answered = False
 
     def _on_loop_error(self, exc: BaseException) -> None:
         self.loop_errors += 1
@@ -377,8 +282,6 @@ class ControllerEmulator:
                             logic.tick(now, send=False)
                         next_t += missed * T
                     out1 = logic.tick(now)
-                    if self._paced:
-                        self._pace_tick(now, out1 is not None)
                 self._send(out1)
                 self._copy_to_monitor(out1)
                 next_t += T

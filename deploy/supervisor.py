@@ -220,23 +220,26 @@ def expand(text: str, values: Mapping[str, str], where: str) -> str:
 
 
 def read_cell(path: str | Path) -> tuple[str, tuple[str, ...]]:
-    """Cell name and robot names of a cell TOML, parsed and validated by
-    :func:`multiflex_core.cell.load_cell` (the one cell reader).
+    """Cell name and robot names from a cell TOML (``[cell] name``, ``[[robots]] name``).
 
     Raises:
-        ConfigError: if the file is missing, not TOML, not a valid cell, or a name is not
-            usable in a Zenoh key.
+        ConfigError: if the file is missing, not TOML, or lacks the names.
     """
-    from multiflex_core.cell import load_cell
-
     p = Path(path)
-    cell = load_cell(p)
-    if not keys.is_valid_name(cell.name):
-        raise ConfigError(f"{p}: [cell] name", f"not a valid name: {cell.name!r}")
-    for i, rn in enumerate(cell.robot_names):
+    try:
+        data = tomllib.loads(p.read_text())
+    except (OSError, tomllib.TOMLDecodeError) as exc:
+        raise ConfigError(str(p), f"cannot read the cell file: {exc}") from exc
+    name = data.get("cell", {}).get("name")
+    if not keys.is_valid_name(name):
+        raise ConfigError(f"{p}: [cell] name", f"missing or not a valid name: {name!r}")
+    robots = []
+    for i, r in enumerate(data.get("robots", [])):
+        rn = r.get("name") if isinstance(r, dict) else None
         if not keys.is_valid_name(rn):
-            raise ConfigError(f"{p}: robots[{i}].name", f"not a valid name: {rn!r}")
-    return cell.name, cell.robot_names
+            raise ConfigError(f"{p}: robots[{i}].name", f"missing or not a valid name: {rn!r}")
+        robots.append(rn)
+    return name, tuple(robots)
 
 
 def load_manifest(

@@ -16,16 +16,8 @@ A cell file is TOML (``deploy/cells/*.toml``)::
     base_xyz = [-0.41, 0.0, 0.0]              # [m]
     base_rpy_deg = [0, 0, 0]
     home_deg = [0, -60, 150, 0, 60, 0]
+    udp_port = 47001
     priority = 2                               # higher wins a goal overlap
-
-    [robots.controller]                         # the robot's hardware driver (RT service)
-    driver = "emu_udp"                          # a driver of services.local_planner.drivers
-    host = "127.0.0.1"                          # IP address or host name of the controller
-    port = 47001                                # its UDP port
-    watchdog_periods = 3                        # the controller's watchdog (emulator default)
-    pacing = "loop"                             # "loop" (own clock) | "controller" (RSI/EGM style)
-    # any other key is an option of the driver (emu_udp: state_timeout_s, auto_reset, ...)
-    # (deprecated shorthand: ``udp_port = 47001`` in the robot table = this table's port)
 
     [[statics]]                                 # swept-sphere primitives and boxes
     name = "table"
@@ -53,10 +45,8 @@ Everything is parsed and validated once, into frozen dataclasses; a bad file is 
 from __future__ import annotations
 
 import hashlib
-import ipaddress
 import math
 import tomllib
-import warnings
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -76,8 +66,6 @@ if TYPE_CHECKING:  # pragma: no cover
 
 __all__ = [
     "CellConfig",
-    "ControllerSpec",
-    "check_host",
     "RobotSpec",
     "StaticSpec",
     "Station",
@@ -136,92 +124,6 @@ def _name(where: str, value: Any) -> str:
 # --------------------------------------------------------------------------- data model
 
 
-PACINGS = ("loop", "controller")
-_CONTROLLER_KEYS = frozenset({"driver", "host", "port", "watchdog_periods", "pacing"})
-
-
-@dataclass(frozen=True, slots=True)
-class ControllerSpec:
-    """A robot's ``[robots.controller]`` table: which hardware driver talks to its controller.
-
-    Attributes:
-        driver: driver name (``emu_udp``: the controller datagram protocol over UDP).
-        host: the controller's IP address or host name (validated, not resolved here).
-        port: its port (0: none given — the driver may require one).
-        watchdog_periods: the controller's watchdog in periods (None: the controller's
-            default; the emulator reads it when started with ``--cell``).
-        pacing: ``"loop"`` (the RT loop's clock) or ``"controller"`` (the controller's
-            state starts each cycle, KUKA RSI / ABB EGM style).
-        options: every other key of the table, for the driver to validate.
-    """
-
-    driver: str = "emu_udp"
-    host: str = "127.0.0.1"
-    port: int = 0
-    watchdog_periods: int | None = None
-    pacing: str = "loop"
-    options: Mapping[str, Any] = field(default_factory=dict)
-
-
-def check_host(where: str, value: Any) -> str:
-    """An IP address or an RFC 1123 host name (not resolved)."""
-    if not isinstance(value, str) or not value:
-        raise ConfigError(where, f"expected an IP address or host name, got {value!r}")
-    try:
-        ipaddress.ip_address(value)
-        return value
-    except ValueError:
-        pass
-    labels = value[:-1].split(".") if value.endswith(".") else value.split(".")
-    ok = len(value) <= 253 and all(
-        0 < len(lb) <= 63
-        and lb[0] != "-"
-        and lb[-1] != "-"
-        and all(c.isascii() and (c.isalnum() or c == "-") for c in lb)
-        for lb in labels
-    )
-    if not ok or labels[-1].isdigit():
-        raise ConfigError(where, f"{value!r} is neither an IP address nor a valid host name")
-    return value
-
-
-def _port(where: str, value: Any) -> int:
-    if isinstance(value, bool) or not isinstance(value, int) or not 0 <= value <= 65535:
-        raise ConfigError(where, f"expected a port number 0..65535, got {value!r}")
-    return value
-
-
-def _controller(w: str, r: Mapping[str, Any]) -> ControllerSpec:
-    """The ``[robots.controller]`` table of robot table ``r`` (``udp_port``: the deprecated
-    shorthand for its ``port``)."""
-    c = r.get("controller", {})
-    if not isinstance(c, Mapping):
-        raise ConfigError(f"{w}.controller", "must be a table ([robots.controller])")
-    port = _port(f"{w}.controller.port", c.get("port", 0))
-    if "udp_port" in r:
-        old = _port(f"{w}.udp_port", r["udp_port"])
-        if "port" in c:
-            raise ConfigError(
-                f"{w}.udp_port", "give the port once: [robots.controller] port (udp_port is deprecated)"
-            )
-        warnings.warn(
-            f"{w}.udp_port is deprecated: write it as [robots.controller] port = {old}",
-            FutureWarning,
-            stacklevel=4,
-        )
-        port = old
-    driver = _name(f"{w}.controller.driver", c.get("driver", "emu_udp"))
-    host = check_host(f"{w}.controller.host", c.get("host", "127.0.0.1"))
-    wd = c.get("watchdog_periods")
-    if wd is not None and (isinstance(wd, bool) or not isinstance(wd, int) or wd < 1):
-        raise ConfigError(f"{w}.controller.watchdog_periods", f"expected an integer >= 1, got {wd!r}")
-    pacing = c.get("pacing", "loop")
-    if pacing not in PACINGS:
-        raise ConfigError(f"{w}.controller.pacing", f"expected one of {PACINGS}, got {pacing!r}")
-    options = {k: v for k, v in c.items() if k not in _CONTROLLER_KEYS}
-    return ControllerSpec(driver, host, port, wd, pacing, options)
-
-
 @dataclass(frozen=True, slots=True)
 class RobotSpec:
     """One robot of the cell, as written in the cell file."""
@@ -231,13 +133,8 @@ class RobotSpec:
     base_xyz: tuple[float, float, float]
     base_rpy_deg: tuple[float, float, float]
     home_deg: tuple[float, ...]
-    controller: ControllerSpec
+    udp_port: int
     priority: int
-
-    @property
-    def udp_port(self) -> int:
-        """The controller's port (``controller.port``; the name of the deprecated key)."""
-        return self.controller.port
 
     def base_in_world(self) -> NDArray[np.float64]:
         """Base pose (4x4) in the world frame."""
@@ -245,7 +142,7 @@ class RobotSpec:
 
     def home_q(self) -> NDArray[np.float64]:
         """Home configuration [rad], shape (nq,)."""
-        q: NDArray[np.float64] = np.radians(np.asarray(self.home_deg, dtype=np.float64))
+        q: NDArray[np.float64] = np.radians(np.asarray(self.home_deg, dtype=float))
         return q
 
 
@@ -437,7 +334,7 @@ def parse_cell(data: Mapping[str, Any], base_dir: Path | None = None, source: st
         raise ConfigError(f"{source}: [[robots]]", "at least one robot is required")
     robots: list[RobotSpec] = []
     seen: set[str] = set()
-    ports: set[tuple[str, int]] = set()
+    ports: set[int] = set()
     for i, r in enumerate(robots_raw):
         w = f"{source}: robots[{i}]"
         if not isinstance(r, Mapping):
@@ -452,13 +349,12 @@ def parse_cell(data: Mapping[str, Any], base_dir: Path | None = None, source: st
         if not desc.is_file():
             raise ConfigError(f"{w}.description", f"robot description file {desc} does not exist")
         nq = read_description(desc).nq  # the light reader: the home has one value per joint
-        ctl = _controller(w, r)
-        endpoint = (ctl.host, ctl.port)
-        if ctl.port and endpoint in ports:
-            raise ConfigError(
-                f"{w}.controller.port", f"port {ctl.port} on {ctl.host} is used by another robot"
-            )
-        ports.add(endpoint)
+        port = r.get("udp_port", 0)
+        if isinstance(port, bool) or not isinstance(port, int) or not 0 <= port <= 65535:
+            raise ConfigError(f"{w}.udp_port", f"expected a port number 0..65535, got {port!r}")
+        if port and port in ports:
+            raise ConfigError(f"{w}.udp_port", f"port {port} is used by another robot")
+        ports.add(port)
         prio = r.get("priority", len(robots_raw) - i)
         if isinstance(prio, bool) or not isinstance(prio, int):
             raise ConfigError(f"{w}.priority", f"expected an integer, got {prio!r}")
@@ -469,7 +365,7 @@ def parse_cell(data: Mapping[str, Any], base_dir: Path | None = None, source: st
                 base_xyz=_vec(f"{w}.base_xyz", r.get("base_xyz", [0, 0, 0]), 3),  # type: ignore[arg-type]
                 base_rpy_deg=_vec(f"{w}.base_rpy_deg", r.get("base_rpy_deg", [0, 0, 0]), 3),  # type: ignore[arg-type]
                 home_deg=_vec(f"{w}.home_deg", r.get("home_deg", [0] * nq), nq),
-                controller=ctl,
+                udp_port=port,
                 priority=prio,
             )
         )
@@ -551,11 +447,8 @@ def parse_cell(data: Mapping[str, Any], base_dir: Path | None = None, source: st
         raise ConfigError(
             f"{source}: [monitor] port", f"expected a port number 0..65535, got {mport!r}"
         )
-    if mport and mport in {port for _, port in ports}:
-        raise ConfigError(
-            f"{source}: [monitor] port",
-            f"port {mport} is a robot's controller port ([robots.controller] port / udp_port)",
-        )
+    if mport and mport in ports:
+        raise ConfigError(f"{source}: [monitor] port", f"port {mport} is a robot's udp_port")
 
     return CellConfig(
         name=name,

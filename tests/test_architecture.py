@@ -72,7 +72,10 @@ ALLOWED: dict[tuple[str, str], str] = {
 }
 """Arrows across floors allowed on purpose: (importer prefix, imported prefix) → why."""
 
-KNOWN: dict[tuple[str, str], str] = {}
+KNOWN: dict[tuple[str, str], str] = {
+    ("services/local_planner/__main__.py", "controller_emu.link"): "issue 12: the RT "
+    "service's emu_udp driver replaces controller_emu.link (branch i12-drivers)",
+}
 """Violations another part of issue 12 removes: (file, imported module) → by what."""
 
 

@@ -10,12 +10,8 @@ never raise:
   bounded :class:`asyncio.Queue` (full → the oldest item is dropped and counted), see
   :meth:`Bridge.subscribe`, :meth:`Bridge.watch_liveliness`;
 * to a real-time thread: :class:`LatestSlot`, a lock-free latest-value slot
-  (``put`` on the consumer's thread, ``take`` in the RT loop, no allocation in ``take``),
-  filled by a *polled* subscription (:meth:`Bridge.subscribe_latest`,
-  :class:`PolledSubscription`): samples wait in a bounded Zenoh (Rust) channel, no Python
-  runs on Zenoh's threads, and the consumer (the RT service's asyncio thread) polls,
-  decodes and validates them when the RT loop sleeps. :meth:`Bridge.poll_liveliness` is
-  the same for liveliness tokens.
+  (``put`` on the Zenoh thread, ``take`` in the RT loop, no allocation in ``take``),
+  see :meth:`Bridge.subscribe_latest`.
 
 Queries are answered on the loop: :meth:`Bridge.queryable` turns an ``async``
 handler into replies — an exception or a timeout becomes an error reply
@@ -63,7 +59,6 @@ import asyncio
 import itertools
 import json
 import logging
-import math
 import socket
 from collections.abc import Awaitable, Callable, Mapping
 from contextlib import closing
@@ -81,7 +76,6 @@ __all__ = [
     "Bridge",
     "LatestSlot",
     "LivelinessChange",
-    "PolledSubscription",
     "Received",
     "ReplyData",
     "Subscription",
@@ -387,92 +381,6 @@ class Subscription(Generic[T]):
             self.handle = None
 
 
-class PolledSubscription:
-    """A subscriber whose samples wait in a bounded Zenoh (Rust) FIFO channel until the
-    consumer polls them (:meth:`poll`) — no Python runs on Zenoh's threads.
-
-    For processes with a real-time thread: a Python callback on a Zenoh thread (normal
-    priority, on a shared CPU) preempted while it holds the GIL stalls a SCHED_FIFO
-    thread for as long (measured: up to 16 ms, a controller watchdog trip); the GIL has
-    no priority inheritance. Polled, the work happens on the consumer's thread, when
-    it chooses (the RT service: while the loop sleeps). A full channel makes Zenoh wait
-    for room (poll at least ``capacity`` samples per interval of the publisher's burst).
-
-    Args:
-        handle: the Zenoh subscriber (declared with a ``FifoChannel``).
-        sink: called with each sample, on the polling thread.
-        bridge: counts exceptions of ``sink`` in ``decode_errors``.
-        on_error: called with such an exception (must not raise; default: nothing).
-    """
-
-    def __init__(
-        self,
-        handle: Any,
-        sink: Callable[[Any], None],
-        bridge: Bridge | None = None,
-        on_error: Callable[[Exception], None] | None = None,
-        capacity: int = 64,
-    ) -> None:
-        self.handle = handle
-        self._sink = sink
-        self._bridge = bridge
-        self._on_error = on_error
-        self.capacity = capacity
-        self.received = 0
-        self.errors = 0
-
-    def poll(
-        self,
-        max_samples: int | None = None,
-        until: float = math.inf,
-        now: Callable[[], float] | None = None,
-    ) -> bool:
-        """Hand the waiting samples to the sink (never blocks, never raises).
-
-        Args:
-            max_samples: at most this many (default: the channel's capacity).
-            until: start no sample at or after this time of ``now``.
-            now: the clock of ``until`` (needed when ``until`` is finite).
-
-        Returns:
-            False when it stopped at ``until`` or ``max_samples`` with samples maybe waiting.
-        """
-        handle = self.handle
-        if handle is None:
-            return True
-        for _ in range(self.capacity if max_samples is None else max_samples):
-            if now is not None and now() >= until:
-                return False
-            try:
-                sample = handle.try_recv()
-            except Exception:  # undeclared / session closed
-                return True
-            if sample is None:
-                return True
-            self.received += 1
-            try:
-                self._sink(sample)
-            except Exception as exc:
-                self.errors += 1
-                if self._bridge is not None:
-                    self._bridge.decode_errors += 1
-                if self._on_error is not None:
-                    try:
-                        self._on_error(exc)
-                    except Exception:
-                        pass
-        return False
-
-    def undeclare(self) -> None:
-        """Stop receiving (idempotent)."""
-        if self.handle is not None:
-            try:
-                self.handle.undeclare()
-            except Exception:  # session already closed
-                pass
-            self.handle = None
-
-
 QueryHandler = Callable[[bytes, str], Awaitable[bytes]]
 """``async handler(payload, parameters) -> reply payload``."""
 
@@ -600,48 +508,30 @@ class Bridge:
         slot: LatestSlot[T],
         decode: Callable[[bytes], T] | None = None,
         on_error: Callable[[Exception], None] | None = None,
-        *,
-        capacity: int = 64,
-    ) -> PolledSubscription:
-        """A polled subscription into a :class:`LatestSlot` (for an RT loop thread).
+    ) -> Any:
+        """Subscribe straight into a :class:`LatestSlot` (for an RT loop thread).
 
-        Samples wait in a Zenoh channel of ``capacity`` until :meth:`PolledSubscription.poll`
-        (on the consumer's thread, e.g. the service's asyncio thread while the loop
-        sleeps); each is decoded and validated there by ``decode`` and put into the slot
-        (latest wins). A ``decode`` exception is counted in ``decode_errors`` and passed
-        to ``on_error``; the slot keeps its last value. Without ``decode`` the slot
-        receives the payload ``bytes``.
+        ``decode`` runs on the Zenoh thread (validation on arrival, outside the RT
+        loop); a decode error is counted in ``decode_errors`` and passed to
+        ``on_error`` (which must not block), and the slot keeps its last value.
+        Without ``decode`` the slot receives the payload ``bytes``.
         """
 
-        def sink(sample: zenoh.Sample) -> None:  # the polling thread
-            data = sample.payload.to_bytes()
-            slot.put(decode(data) if decode is not None else data)  # type: ignore[arg-type]
+        def on_sample(sample: zenoh.Sample) -> None:  # Zenoh thread
+            try:
+                data = sample.payload.to_bytes()
+                slot.put(decode(data) if decode is not None else data)  # type: ignore[arg-type]
+            except Exception as exc:
+                self.decode_errors += 1
+                if on_error is not None:
+                    try:
+                        on_error(exc)
+                    except Exception:
+                        pass
 
-        handle = self.session.declare_subscriber(key, zenoh.handlers.FifoChannel(capacity))
-        sub = PolledSubscription(handle, sink, self, on_error, capacity)
-        self._declared.append(sub)
-        return sub
-
-    def poll_liveliness(
-        self,
-        key: str,
-        on_change: Callable[[LivelinessChange], None],
-        *,
-        history: bool = True,
-        capacity: int = 64,
-    ) -> PolledSubscription:
-        """Liveliness changes of ``key``, polled like :meth:`subscribe_latest`:
-        ``on_change`` runs on the polling thread."""
-
-        def sink(sample: zenoh.Sample) -> None:
-            on_change(LivelinessChange(str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT))
-
-        handle = self.session.liveliness().declare_subscriber(
-            key, zenoh.handlers.FifoChannel(capacity), history=history
-        )
-        sub = PolledSubscription(handle, sink, self, None, capacity)
-        self._declared.append(sub)
-        return sub
+        handle = self.session.declare_subscriber(key, on_sample)
+        self._declared.append(handle)
+        return handle
 
     # ---- queries
 

@@ -13,10 +13,6 @@ disables the garbage collector and runs. Refused RT steps are logged as warnings
 loop runs anyway. SIGTERM / SIGINT stop it cleanly (robots decelerate, controllers get
 BYE); the last log line holds the run's statistics (JSON).
 
-Controllers: each robot's hardware driver comes from its ``[robots.controller]`` table in
-the cell (driver, host, port, pacing and the driver's options); the flags below override
-single fields for every robot (``--port`` per robot).
-
 Exit status: 0 after a clean stop, 1 if the loop failed, 2 for a configuration error.
 """
 
@@ -37,6 +33,8 @@ from multiflex_core.cpus import split_cpus
 from multiflex_core.errors import ConfigError, MultiflexError
 
 log = logging.getLogger("services.local_planner")
+
+_LOOPBACK = "127.0.0.1"
 
 
 class _Help(argparse.ArgumentDefaultsHelpFormatter):
@@ -142,32 +140,32 @@ def build_parser() -> argparse.ArgumentParser:
         "the phase-locked I/O makes it irrelevant and smaller values only force the loop "
         "off the GIL mid-cycle)",
     )
-    c = p.add_argument_group("controllers (default: each robot's [robots.controller] table)")
+    c = p.add_argument_group("controllers")
     c.add_argument(
         "--controller-host",
-        help="override the host (IP address or name) of every robot's controller",
+        default=_LOOPBACK,
+        help="host of the robot controllers (loopback only)",
     )
     c.add_argument(
         "--port",
         metavar="R=PORT,...",
-        help="override the cell's controller ports, e.g. r1=47201,r2=47202",
+        help="override the cell's controller UDP ports, e.g. r1=47201,r2=47202",
     )
     c.add_argument(
         "--sync-timeout-s",
         type=float,
-        help="a controller that does not answer within this gets a FAULT event (retrying) "
-        "(default: the driver's, 1 s)",
+        default=1.0,
+        help="a controller that does not answer within this gets a FAULT event (retrying)",
     )
     c.add_argument(
         "--state-timeout-ms",
         type=float,
-        help="no controller state for this long: controller lost, reconnect "
-        "(default: the driver's, 100 ms; at least 3 periods)",
+        default=100.0,
+        help="no controller state for this long: controller lost, reconnect",
     )
     c.add_argument(
         "--auto-reset",
         action="store_true",
-        default=None,
         help="reset a protectively stopped controller once the robot is at rest "
         "(default: an operator resets it)",
     )
@@ -247,16 +245,14 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _main(args: argparse.Namespace) -> int:
-    from multiflex_core.cell import check_host, load_cell
+    from multiflex_core.cell import load_cell
 
+    if args.controller_host != _LOOPBACK:
+        raise ConfigError("--controller-host", f"only {_LOOPBACK} is supported")
     cell = load_cell(args.cell)
     names = tuple(r.name for r in cell.robots)
-    specs = {r.name: r.controller for r in cell.robots}
-    if args.controller_host is not None:
-        host = check_host("--controller-host", args.controller_host)
-        specs = {n: replace(c, host=host) for n, c in specs.items()}
-    for n, port in parse_ports(args.port, names).items():
-        specs[n] = replace(specs[n], port=port)
+    ports = {r.name: r.udp_port for r in cell.robots}
+    ports.update(parse_ports(args.port, names))
     period_ms = args.period_ms
     if period_ms is None:
         period_ms = float(cell.local_planner.get("period_ms", 4.0))
@@ -271,13 +267,12 @@ def _main(args: argparse.Namespace) -> int:
         cpu = None
     _split_cpus(cpu)  # before Zenoh / numba threads exist, so they inherit it
 
+    from controller_emu.link import ControllerLink
     from multiflex_core.clock import MonotonicClock
     from multiflex_core.local_planner import LocalPlanner, LocalPlannerConfig
     from services.common.bridge import Bridge, merge_overrides
 
-    from . import drivers as hw
-    from .rt_loop import RTLoop, RTLoopConfig
-    from .rt_setup import default_spin_s, default_switch_interval_s
+    from .rt_loop import RTLoop, RTLoopConfig, default_spin_s, default_switch_interval_s
     from .service import LocalPlannerService, ServiceConfig
 
     spin_s = default_spin_s(T) if args.spin_us is None else max(0.0, args.spin_us * 1e-6)
@@ -285,8 +280,7 @@ def _main(args: argparse.Namespace) -> int:
     log.info(
         "cell %s: robots %s, period %.3f ms, controllers %s",
         cell.name, ",".join(names), period_ms,
-        ", ".join(f"{n}: {specs[n].driver}@{specs[n].host}:{specs[n].port}"
-                  + (" (paces the loop)" if specs[n].pacing == "controller" else "") for n in names),
+        ", ".join(f"{n}@{_LOOPBACK}:{ports[n]}" for n in names),
     )  # fmt: skip
     robots = cell.build_robots()
     clock = MonotonicClock(spin_s=spin_s)
@@ -304,6 +298,9 @@ def _main(args: argparse.Namespace) -> int:
             else max(1e-6, args.switch_interval_us * 1e-6)
         ),
         state_interval_s=args.state_interval_ms * 1e-3,
+        sync_timeout_s=args.sync_timeout_s,
+        state_timeout_s=max(args.state_timeout_ms * 1e-3, 3 * T),
+        auto_reset=args.auto_reset,
     )
     io_prio: int | None = None
     if rt_on:
@@ -311,28 +308,11 @@ def _main(args: argparse.Namespace) -> int:
             max(1, args.rt_priority - 5) if args.io_rt_priority is None else args.io_rt_priority
         )
         io_prio = io_prio if io_prio > 0 else None
-    drivers: list[hw.HardwareInterface] = []
+    links = [ControllerLink(ports[n], robot=n) for n in names]
     try:
-        for n in names:
-            spec = specs[n]
-            state_timeout_s = (
-                args.state_timeout_ms * 1e-3
-                if args.state_timeout_ms is not None
-                else float(spec.options.get("state_timeout_s", 0.1))
-            )
-            drivers.append(
-                hw.create(
-                    spec,
-                    n,
-                    T,
-                    sync_timeout_s=args.sync_timeout_s,
-                    state_timeout_s=max(state_timeout_s, 3 * T),
-                    auto_reset=args.auto_reset,
-                )
-            )
         loop = RTLoop(
             planner,
-            drivers,
+            links,
             clock,
             rt_cfg,
             initial_q=np.array([r.home_q() for r in cell.robots]),
@@ -355,8 +335,8 @@ def _main(args: argparse.Namespace) -> int:
         )
         rc = asyncio.run(service.run())
     finally:
-        for d in drivers:
-            d.deactivate()
+        for link in links:
+            link.close()
     if args.stats_json is not None:
         try:
             args.stats_json.write_text(json.dumps(service.final_stats, indent=2, default=float))

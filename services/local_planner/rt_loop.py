@@ -3,14 +3,13 @@
 Each period ``k`` (deadline ``t_k = t_0 + k·T``)::
 
     wait until t_k            sleep to ``spin_s`` before t_k, spin the rest (the Clock);
-                              always a real kernel sleep, even when late (RT throttling) —
-                              or, paced by a controller, until its state arrives (below)
-    read                      every driver's newest measured state (non-blocking); the
-                              drivers' reports (synced / stopped / lost ...) → events
+                              always a real kernel sleep, even when late (RT throttling)
+    read                      every controller's newest STATE (non-blocking); sync /
+                              fault / loss state machine per robot
     plans                     newest validated PlanMsg per robot from its LatestSlot
                               (at most ``max_plans_per_cycle``: set_plan allocates)
     update                    LocalPlanner.update(inp, out): trajectory → rows → QP
-    write                     one setpoint per synced robot; done_seq → SUBTASK_DONE;
+    send                      one setpoint per synced robot; done_seq → SUBTASK_DONE;
                               decimated state → outbound ring
 
 Timing is recorded into fixed-size log-linear histograms (:class:`LatencyHistogram`):
@@ -18,70 +17,69 @@ wake lateness ``actual − t_k`` and the compute time of each stage. A cycle who
 after ``t_{k+1}`` is an *overrun*: the loop skips to the next future deadline and counts
 the deadlines it missed (``missed_deadlines``) — never absorbed silently.
 
-Hardware: one driver per robot (:mod:`services.local_planner.drivers`, the ros2_control
-shape: ``activate``, ``read(t)``, ``write(q, t)``, ``health``, ``deactivate``). Each driver
-owns its connection lifecycle (sessions, resync, reconnects, resets) and reports its
-transitions as :class:`~.drivers.DriverEvent` reports; the loop never sees a protocol. Per
-robot the loop keeps only a :class:`~.drivers.HardwareMode` and acts on the reports:
-
-* SYNCED → ``lp.resync(i, q, dq)`` at the measured state (no setpoint jump after a
-  restart), ``ACTIVE``; a RECOVERED event if a fault was reported before, else a log line;
-* STOPPED / REJECTED (protective stop, fault; a rejected setpoint) → plan dropped, hold at
-  measured, FAULT event, ``STOPPED`` (no setpoints until the driver reports SYNCED again);
-* LOST → plan dropped, hold at measured, CONTROLLER_LOST event, ``CONNECTING``;
-* SYNC_TIMEOUT → one FAULT event (the robot stays ``CONNECTING``, the driver retries).
-
-Pacing: by default the loop runs on its own clock. When one robot's driver is paced by its
-controller (``pacing = "controller"``: KUKA RSI, ABB EGM style, the controller sends its
-state every cycle and expects the answer within it), each cycle starts when that driver's
-state is ready (``driver.wait``, a real sleep on its socket) and the schedule follows the
-controller (``t_k`` re-anchored on each arrival; ``wake_late`` is then the arrival's
-lateness behind the expected one); a controller that stays silent for half a period past
-the expected arrival lets the loop run that cycle on its own clock (so that the loss is
-detected and the other robots keep their setpoints).
-
-If the planner goes silent nothing special is needed: the active plan runs to its end,
-then the robot holds (reactive) — the loop never waits for the planner.
-
 Hand-over (no locks, no blocking in the loop):
 
-* in: :class:`~.inbox.PlanInbox` — the service's polled subscription decodes and validates
-  a plan (shape, finiteness, joint limits, robot, seq) on its asyncio thread and puts it
-  into that robot's :class:`~services.common.bridge.LatestSlot`; a bad plan never reaches
-  the loop.
+* in: :class:`PlanInbox` — a Zenoh callback decodes and validates a plan (shape,
+  finiteness, joint limits, robot, seq) and puts it into that robot's
+  :class:`~services.common.bridge.LatestSlot`; a bad plan never reaches the loop.
 * out: a ``collections.deque(maxlen=ring_size)`` of plain tuples (``OUT_STATE`` /
   ``OUT_EVENT`` / ``OUT_LOG``), appended by the loop, drained and published by an
   asyncio task; a full ring drops the oldest item and counts it. The consumer is woken
   through a pipe just before the loop sleeps and told when the loop wakes again
   (:attr:`RTLoop.io_until`), so that its GIL holds fit into the loop's sleep.
 
+Per robot, the controller state machine (``LinkMode``):
+
+* ``CONNECTING``: HELLO every ``hello_retry_s`` until WELCOME + first STATE; then
+  ``lp.resync(i, q, dq)`` from the measured state (no setpoint jump after a restart)
+  and ``ACTIVE``. Not answering within ``sync_timeout_s`` → one FAULT event; keeps
+  retrying, sends no setpoints.
+* ``ACTIVE``: setpoints every period. STATE with status ≠ OK (protective stop, fault)
+  → plan dropped, hold at measured, FAULT event, ``STOPPED``. A newly latched fault bit
+  with status OK (the controller rejected a setpoint and keeps tracking its last
+  accepted one) → the same: no further setpoints (its limit checks run against that
+  accepted setpoint, so a stream resumed from the measured state would be rejected as
+  well), the controller's watchdog brings the robot to rest.
+  No STATE for ``state_timeout_s`` → CONTROLLER_LOST event, ``CONNECTING``.
+* ``STOPPED``: no setpoints; when the controller reports OK with its faults cleared
+  (reset by the operator, or by us with ``auto_reset`` once it is at rest) → resync at
+  the measured state, RECOVERED event.
+
+If the planner goes silent nothing special is needed: the active plan runs to its end,
+then the robot holds (reactive) — the loop never waits for the planner.
+
 Never raises out of the loop: one boundary handler turns an unexpected exception into
 FAULT — every synced robot decelerates within its limits and holds, its plan is dropped,
 the error is counted and logged at a limited rate.
 
-RT setup (:mod:`.rt_setup`, all optional, each refused step logged as a warning): CPU
-affinity of the loop thread, SCHED_FIFO, ``gc.freeze()`` + ``gc.disable()`` while the loop
-runs, ``sys.setswitchinterval``, ``mlockall(MCL_CURRENT)``. The Zenoh session must be
-opened before :meth:`RTLoop.start` so that Zenoh's threads keep normal priority.
+RT setup (all optional, each refused step logged as a warning): CPU affinity of the loop
+thread, SCHED_FIFO, ``gc.freeze()`` + ``gc.disable()`` while the loop runs,
+``sys.setswitchinterval``, ``mlockall(MCL_CURRENT)``. Never ``MCL_FUTURE``: in a process
+that also runs Zenoh it caused 30–60 ms stalls (DESIGN.md "Real-time notes"), so at most
+the pages present after setup are locked. The Zenoh session must be opened before
+:meth:`RTLoop.start` so that Zenoh's threads keep normal priority.
 """
 
 from __future__ import annotations
 
+import ctypes
 import enum
+import gc
 import logging
 import math
 import os
+import sys
 import threading
 from collections import deque
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
-from typing import Any
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
 
 from multiflex_core.clock import Clock
-from multiflex_core.errors import ConfigError
+from multiflex_core.errors import ConfigError, ProtocolError
 from multiflex_core.histogram import Histogram as LatencyHistogram
 from multiflex_core.local_planner import (
     LocalPlanner,
@@ -89,26 +87,24 @@ from multiflex_core.local_planner import (
     LocalPlannerOutput,
     RobotPhase,
 )
-from multiflex_core.protocol.datagram import ControllerStatus, Fault
-from multiflex_core.protocol.messages import EventKind, PlanMsg, RobotStatus
+from multiflex_core.protocol import datagram as dg
+from multiflex_core.protocol.messages import EventKind, PlanMsg, RobotEvent, RobotStatus
+from services.common.bridge import LatestSlot
 
-from .drivers.base import DriverEvent, HardwareInterface, HardwareMode, Pacing
-from .inbox import InboxCounters, PlanInbox, PlanRejected
-from .rt_setup import RTReport, default_spin_s, default_switch_interval_s, setup_rt, teardown_rt
+if TYPE_CHECKING:  # pragma: no cover
+    from multiflex_core.robot import RobotModel
 
 __all__ = [
     "OUT_EVENT",
     "OUT_LOG",
     "OUT_STATE",
     "Detail",
-    "HardwareMode",
-    "InboxCounters",
     "LatencyHistogram",
+    "LinkMode",
     "PlanInbox",
     "PlanRejected",
     "RTLoop",
     "RTLoopConfig",
-    "RTReport",
     "default_spin_s",
     "default_switch_interval_s",
     "describe",
@@ -122,6 +118,14 @@ OUT_EVENT = 1
 """``(OUT_EVENT, i, EventKind, plan_seq, t, Detail, a, b)``; ``a``, ``b``: detail numbers."""
 OUT_LOG = 2
 """``(OUT_LOG, i, Detail, a, b)``: something for the service's log, not the planner."""
+
+
+class LinkMode(enum.IntEnum):
+    """Per-robot controller connection state (see module docstring)."""
+
+    CONNECTING = 0
+    ACTIVE = 1
+    STOPPED = 2
 
 
 class Detail(enum.IntEnum):
@@ -167,7 +171,7 @@ def describe(code: Detail | int, a: float = 0, b: float = 0) -> str:
     if code == Detail.PLANNER_FAULT:
         return "local planner step failed: robot decelerates and holds, plan dropped"
     if code == Detail.NOT_READY:
-        return f"robot not ready ({HardwareMode(int(a)).name.lower()}): plan rejected"
+        return f"robot not ready ({LinkMode(int(a)).name.lower()}): plan rejected"
     if code == Detail.PLAN_FAILED:
         return "trajectory generation failed for this plan: plan rejected"
     if code == Detail.RECOVERED:
@@ -188,7 +192,7 @@ def describe(code: Detail | int, a: float = 0, b: float = 0) -> str:
 
 def _status_name(v: int) -> str:
     try:
-        return ControllerStatus(v).name
+        return dg.ControllerStatus(v).name
     except ValueError:
         return str(v)
 
@@ -196,7 +200,7 @@ def _status_name(v: int) -> str:
 def _fault_names(v: int) -> str:
     if v == 0:
         return "none"
-    return "|".join(f.name or "" for f in Fault if f and v & f) or str(v)
+    return "|".join(f.name or "" for f in dg.Fault if f and v & f) or str(v)
 
 
 # --------------------------------------------------------------------------- histogram
@@ -223,6 +227,24 @@ class _Window:
 # --------------------------------------------------------------------------- config
 
 
+def default_spin_s(period_s: float) -> float:
+    """Default busy-wait tail before each deadline [s]: 200 µs at periods ≤ 2 ms, 100 µs
+    above (sleeping gets relatively cheaper); never more than a quarter period."""
+    spin = 200e-6 if period_s <= 0.002 + 1e-12 else 100e-6
+    return min(spin, period_s / 4.0)
+
+
+def default_switch_interval_s(period_s: float) -> float:
+    """Default ``sys.setswitchinterval`` [s]: a quarter period within [200 µs, 5 ms].
+
+    Measured (2 vCPUs, other core stressed): at 1 ms the non-RT I/O step sometimes
+    overlaps the next cycle; 200 µs cut the loop's wake p99 from 360 µs (5 ms interval)
+    to 1.2 µs. At ≥ 4 ms the phase-locked I/O step ends while the loop sleeps, and a
+    small interval only forces the loop itself off the GIL mid-cycle.
+    """
+    return min(5e-3, max(200e-6, period_s / 4.0))
+
+
 @dataclass(frozen=True, slots=True)
 class RTLoopConfig:
     """Settings of the RT loop (documented defaults).
@@ -239,6 +261,18 @@ class RTLoopConfig:
         min_sleep_s: the loop sleeps at least this long each cycle even when late, so a
             SCHED_FIFO thread is never throttled by the kernel (950 ms / 1 s budget).
         state_interval_s: decimation of the RobotStateMsg output [s].
+        hello_retry_s: HELLO retransmission while connecting [s].
+        sync_timeout_s: no sync within this → a FAULT event (retrying continues) [s].
+        sync_rest_dq: a (re)connected controller is taken over only once its robot moves
+            slower than this on every joint [rad/s]. The measured state is up to a period
+            or two old when the first setpoint arrives; taking over a moving robot would
+            anchor the stream behind it and the controller's acceleration check rejects
+            it (seen in a soak after a 100 ms host stall). A new session without setpoints
+            holds the last target, so the robot comes to rest by itself.
+        state_timeout_s: no STATE for this long → controller lost [s].
+        auto_reset: send RESET to a stopped controller once it is at rest (default: the
+            operator resets it, e.g. the emulator's ``reset()`` / a pendant).
+        auto_reset_interval_s: RESET retransmission while stopped [s].
         ring_size: capacity of the outbound ring (oldest dropped and counted when full).
         max_plans_per_cycle: plans applied per period (``set_plan`` costs ~0.1–0.3 ms).
         warmup_cycles: ``update`` calls before the first deadline (caches, JIT loads).
@@ -254,6 +288,12 @@ class RTLoopConfig:
     switch_interval_s: float | None = None
     min_sleep_s: float = 30e-6
     state_interval_s: float = 0.01
+    hello_retry_s: float = 0.1
+    sync_timeout_s: float = 1.0
+    sync_rest_dq: float = 1e-3
+    state_timeout_s: float = 0.1
+    auto_reset: bool = False
+    auto_reset_interval_s: float = 0.2
     ring_size: int = 4096
     max_plans_per_cycle: int = 1
     warmup_cycles: int = 20
@@ -276,24 +316,219 @@ class RTLoopConfig:
             raise ConfigError("RTLoopConfig.ring_size", "must be >= 16")
         if self.max_plans_per_cycle < 1:
             raise ConfigError("RTLoopConfig.max_plans_per_cycle", "must be >= 1")
+        if self.state_timeout_s <= self.period_s:
+            raise ConfigError("RTLoopConfig.state_timeout_s", "must exceed the period")
+        if not self.sync_rest_dq > 0.0:
+            raise ConfigError("RTLoopConfig.sync_rest_dq", "must be > 0")
+
+
+# --------------------------------------------------------------------------- links
+
+
+class Link(Protocol):
+    """What the loop needs of a controller link (:class:`controller_emu.link.ControllerLink`)."""
+
+    port: int
+    session: int
+    welcome: dg.Welcome | None
+
+    def send_hello(self) -> int: ...
+    def forget_session(self) -> None: ...
+    def poll(self, max_datagrams: int = 64) -> dg.State | None: ...
+    def send_setpoint(self, q: NDArray[np.float64], t: float) -> bool: ...
+    def send_reset(self) -> bool: ...
+
+
+# --------------------------------------------------------------------------- plan inbox
+
+
+class PlanRejected(Exception):
+    """A received plan failed validation; ``event`` is the PLAN_REJECTED reply."""
+
+    def __init__(self, event: RobotEvent) -> None:
+        super().__init__(event.detail)
+        self.event = event
+
+
+@dataclass(slots=True)
+class InboxCounters:
+    """Counts of the plan inbox (written by Zenoh callback threads)."""
+
+    offered: int = 0
+    accepted: int = 0
+    rejected: int = 0
+    undecodable: int = 0
+
+
+class PlanInbox:
+    """Decode + validate plans where they arrive (a Zenoh thread), hand valid ones to the loop.
+
+    Checks, in order: the bytes decode as a :class:`PlanMsg` (shape (m, 6), finite
+    values, field ranges — the schema's own validation); the message names this robot;
+    ``seq`` is greater than the last one offered; every waypoint lies within the joint
+    limits (``tol`` [rad]). A valid plan replaces the robot's slot content (latest wins);
+    an invalid one is counted and returned as a PLAN_REJECTED :class:`RobotEvent` for
+    the caller to publish — it never reaches the loop.
+
+    Args:
+        names: robot names, in the planner's robot order.
+        q_min, q_max: per robot joint limits (6,) [rad].
+        clock: time source for event stamps.
+        tol: joint-limit tolerance [rad].
+    """
+
+    def __init__(
+        self,
+        names: Sequence[str],
+        q_min: Sequence[NDArray[np.float64]],
+        q_max: Sequence[NDArray[np.float64]],
+        clock: Clock,
+        tol: float = 1e-9,
+    ) -> None:
+        self.names = tuple(names)
+        self.q_min = [np.asarray(q, dtype=float) - tol for q in q_min]
+        self.q_max = [np.asarray(q, dtype=float) + tol for q in q_max]
+        self.clock = clock
+        self.slots: list[LatestSlot[PlanMsg]] = [LatestSlot() for _ in self.names]
+        self.last_seq = [0] * len(self.names)
+        self.counters = InboxCounters()
+
+    @classmethod
+    def for_robots(cls, robots: Sequence[RobotModel], clock: Clock) -> PlanInbox:
+        """Inbox for these robot models (their names and joint limits)."""
+        return cls(
+            [r.name for r in robots], [r.q_min for r in robots], [r.q_max for r in robots], clock
+        )
+
+    def reset_sequences(self) -> None:
+        """Forget the last seq of every robot (a new planner instance numbers from 1)."""
+        for i in range(len(self.last_seq)):
+            self.last_seq[i] = 0
+
+    def validate(self, i: int, msg: PlanMsg) -> str | None:
+        """Why ``msg`` cannot be executed by robot ``i`` (None: it can)."""
+        name = self.names[i]
+        if msg.robot != name:
+            return f"plan names robot '{msg.robot}' but arrived on robot '{name}''s key"
+        if msg.seq <= self.last_seq[i]:
+            return f"seq {msg.seq} is not greater than the last accepted seq {self.last_seq[i]}"
+        path = msg.path
+        if path.shape[1] != self.q_min[i].shape[0]:  # the wire carries any nq: check the robot's
+            return (
+                f"path has {path.shape[1]} joints per waypoint, robot '{name}' has "
+                f"{self.q_min[i].shape[0]}"
+            )
+        lo = path < self.q_min[i]
+        hi = path > self.q_max[i]
+        if lo.any() or hi.any():
+            row, joint = np.argwhere(lo | hi)[0]
+            v = float(path[row, joint])
+            return (
+                f"waypoint {int(row)} joint {int(joint) + 1} = {math.degrees(v):.3f} deg is outside "
+                f"[{math.degrees(self.q_min[i][joint]):.3f}, {math.degrees(self.q_max[i][joint]):.3f}] deg"
+            )
+        return None
+
+    def check(self, i: int, data: bytes | bytearray | memoryview) -> PlanMsg:
+        """Decode and validate one payload for robot ``i``; on success the plan becomes the
+        robot's newest accepted seq (the caller puts it into ``slots[i]``).
+
+        Raises:
+            PlanRejected: with the PLAN_REJECTED event to publish (nothing else).
+        """
+        c = self.counters
+        c.offered += 1
+        try:
+            try:
+                msg = PlanMsg.decode(data)
+            except ProtocolError as exc:
+                c.undecodable += 1
+                c.rejected += 1
+                raise PlanRejected(self._reject(i, 0, str(exc))) from None
+            why = self.validate(i, msg)
+            if why is not None:
+                c.rejected += 1
+                raise PlanRejected(self._reject(i, msg.seq, why))
+            self.last_seq[i] = msg.seq
+            c.accepted += 1
+            return msg
+        except PlanRejected:
+            raise
+        except Exception as exc:  # defensive: never another exception type
+            c.rejected += 1
+            raise PlanRejected(self._reject(i, 0, f"{type(exc).__name__}: {exc}")) from None
+
+    def offer(self, i: int, data: bytes | bytearray | memoryview) -> RobotEvent | None:
+        """:meth:`check` and hand the plan to the loop (any thread; never raises).
+
+        Returns:
+            None when the plan was handed to the loop, else the PLAN_REJECTED event.
+        """
+        try:
+            msg = self.check(i, data)
+        except PlanRejected as rej:
+            return rej.event
+        self.slots[i].put(msg)
+        return None
+
+    def _reject(self, i: int, seq: int, why: str) -> RobotEvent:
+        return RobotEvent(
+            self.names[i], EventKind.PLAN_REJECTED, seq, float(self.clock.now()), why[:4000]
+        )
+
+
+# --------------------------------------------------------------------------- RT setup
+
+
+_PR_SET_TIMERSLACK = 29
+_MCL_CURRENT = 1
+
+
+@dataclass(slots=True)
+class RTReport:
+    """What the RT setup achieved (for logs and telemetry)."""
+
+    tid: int = 0
+    cpu: int | None = None
+    fifo_priority: int | None = None
+    gc_frozen: bool = False
+    switch_interval_s: float = 0.0
+    memory_locked: bool = False
+    timer_slack_ns: int | None = None
+    warnings: list[str] = field(default_factory=list)
+
+    def as_dict(self) -> dict[str, Any]:
+        return {
+            "tid": self.tid,
+            "cpu": self.cpu,
+            "fifo_priority": self.fifo_priority,
+            "gc_frozen": self.gc_frozen,
+            "switch_interval_s": self.switch_interval_s,
+            "memory_locked": self.memory_locked,
+            "timer_slack_ns": self.timer_slack_ns,
+            "warnings": list(self.warnings),
+        }
+
+
+def _libc() -> Any:
+    return ctypes.CDLL(None, use_errno=True)
 
 
 # --------------------------------------------------------------------------- the loop
 
 
 class RTLoop:
-    """The RT thread driving one :class:`LocalPlanner` and one hardware driver per robot.
+    """The RT thread driving one :class:`LocalPlanner` and one controller link per robot.
 
     Args:
         planner: the local planner (owned by the loop while it runs; call its non-RT
             methods only through the loop).
-        drivers: one hardware driver per robot, in the planner's robot order; the loop
-            activates them on its thread, the caller deactivates them after :meth:`stop`
-            (:meth:`deactivate_drivers`). At most one may be paced by its controller.
+        links: one controller link per robot, in the planner's robot order; the loop
+            opens their sessions (HELLO) itself, the caller closes them after :meth:`stop`.
         clock: time source; its ``spin_s`` (if any) is the spin tail before each deadline.
         config: loop settings.
         inbox: the plan inbox (default: one built from the planner's robots).
-        initial_q: per robot joint position [rad] (R, nq) the planner assumes until a
+        initial_q: per robot joint position [rad] (R, 6) the planner assumes until a
             controller answers (default: the planner's current commanded state).
         hook: test seam, called as ``hook(cycle)`` right after ``update`` (e.g. to slow
             the compute down); its time counts into the ``update`` stage.
@@ -302,7 +537,7 @@ class RTLoop:
     def __init__(
         self,
         planner: LocalPlanner,
-        drivers: Sequence[HardwareInterface],
+        links: Sequence[Link],
         clock: Clock,
         config: RTLoopConfig | None = None,
         *,
@@ -316,21 +551,12 @@ class RTLoop:
                 "RTLoopConfig.period_s",
                 f"loop period {cfg.period_s} s differs from the local planner's {planner.T} s",
             )
-        if len(drivers) != planner.n:
-            raise ValueError(f"{len(drivers)} drivers for {planner.n} robots")
-        paced = [d for d in drivers if getattr(d, "pacing", Pacing.LOOP) == Pacing.CONTROLLER]
-        if len(paced) > 1:
-            raise ConfigError(
-                "controller.pacing",
-                "at most one robot's controller may pace the loop, got "
-                + ", ".join(str(getattr(d, "robot", "?")) for d in paced),
-            )
+        if len(links) != planner.n:
+            raise ValueError(f"{len(links)} links for {planner.n} robots")
         self.cfg = cfg
         self.lp = planner
         self._lp_timed = planner.timed
-        self.drivers = list(drivers)
-        self.pacer: Any = paced[0] if paced else None
-        """The driver whose controller paces the loop (None: the loop's own clock)."""
+        self.links = list(links)
         self.clock = clock
         self.names = planner.names
         self.n = n = planner.n
@@ -341,21 +567,22 @@ class RTLoop:
         self.hook = hook
         self.inp = LocalPlannerInput.zeros(n)
         self.out = LocalPlannerOutput.zeros(n)
-        self.nq = nq = [len(r.q_min) for r in planner.robots]
-        """Joint count of each robot (its model's)."""
-        q0 = (
-            planner.q.copy()
-            if initial_q is None
-            else [np.asarray(initial_q[i], float).reshape(nq[i]) for i in range(n)]
-        )
+        q0 = planner.q.copy() if initial_q is None else np.asarray(initial_q, float).reshape(n, 6)
         for i in range(n):
             self.inp.q[i] = q0[i]
             planner.resync(i, q0[i])
         # per robot state (plain lists: fast scalar access from Python)
-        self.mode = [HardwareMode.CONNECTING] * n
+        self.mode = [LinkMode.CONNECTING] * n
+        self._t_connect = [0.0] * n
+        self._next_hello = [0.0] * n
+        self._next_reset = [0.0] * n
+        self._last_state_t = [0.0] * n
+        self._last_faults = [0] * n
+        self._sync_reported = [False] * n
         self._fault_reported = [False] * n
+        self._rest_wait = [False] * n
         self._meas_q: list[tuple[float, ...]] = [tuple(float(x) for x in q0[i]) for i in range(n)]
-        self._meas_dq: list[tuple[float, ...]] = [(0.0,) * nq[i] for i in range(n)]
+        self._meas_dq: list[tuple[float, ...]] = [(0.0,) * 6 for _ in range(n)]
         self.plan_seq = [0] * n
         self._waiting = [False] * n
         self._holding = [False] * n
@@ -365,7 +592,7 @@ class RTLoop:
         self._state_every = max(1, int(round(cfg.state_interval_s / self.T)))
         self._state_countdown = 1
         self._dq_step = [r.ddq_max * self.T for r in planner.robots]
-        self._dq_tmp = [np.zeros(k) for k in nq]
+        self._dq_tmp = np.zeros(6)
         # counters (written by the loop thread only)
         self.cycles = 0
         self.deadlines = 0
@@ -384,8 +611,6 @@ class RTLoop:
         self.controller_lost = 0
         self.resyncs = 0
         self.sync_rest_waits = 0
-        self.paced_cycles = 0
-        """Cycles started by the pacing controller's state (controller pacing only)."""
         self.states_out = 0
         self.last_error = ""
         # timing windows: the loop fills _win, the service reads _spare after a swap
@@ -411,6 +636,8 @@ class RTLoop:
         self._thread: threading.Thread | None = None
         self._stopping = False
         self._t_stop = 0.0
+        self._gc_was_enabled = True
+        self._old_switch = sys.getswitchinterval()
 
     # ------------------------------------------------------------------ lifecycle (non-RT)
 
@@ -452,8 +679,8 @@ class RTLoop:
         self._kick = True
 
     def close(self) -> None:
-        """Deactivate the drivers and close the wake-up pipe (after :meth:`stop`; idempotent)."""
-        self.deactivate_drivers()
+        """Close the links (BYE) and the wake-up pipe (after :meth:`stop`; idempotent)."""
+        self.close_links()
         for fd in (self._notify_r, self._notify_w):
             if fd >= 0:
                 try:
@@ -462,25 +689,17 @@ class RTLoop:
                     pass
         self._notify_r = self._notify_w = -1
 
-    def deactivate_drivers(self) -> None:
-        """Deactivate every driver (sessions closed; after :meth:`stop`; idempotent)."""
+    def close_links(self) -> None:
+        """Send BYE on every link and close it (after :meth:`stop`; idempotent)."""
         if self.alive:
-            raise RuntimeError("stop the RT loop before deactivating its drivers")
-        for d in self.drivers:
-            try:
-                d.deactivate()
-            except Exception as exc:  # pragma: no cover - one driver must not block the others
-                log.warning("driver of %s: deactivate failed: %r", getattr(d, "robot", "?"), exc)
-
-    def health(self) -> list[dict[str, Any]]:
-        """Every driver's :class:`~.drivers.Health` as a dict (any thread, not the loop's)."""
-        out = []
-        for d in self.drivers:
-            try:
-                out.append(d.health().as_dict())
-            except Exception as exc:  # pragma: no cover - diagnostics only
-                out.append({"error": repr(exc)})
-        return out
+            raise RuntimeError("stop the RT loop before closing its links")
+        for link in self.links:
+            close = getattr(link, "close", None)
+            if close is not None:
+                try:
+                    close()
+                except OSError:  # pragma: no cover
+                    pass
 
     @property
     def alive(self) -> bool:
@@ -573,7 +792,6 @@ class RTLoop:
             "controller_lost": self.controller_lost,
             "resyncs": self.resyncs,
             "sync_rest_waits": self.sync_rest_waits,
-            "paced_cycles": self.paced_cycles,
             "states_out": self.states_out,
             "notify_drops": self.notify_drops,
         }
@@ -582,17 +800,62 @@ class RTLoop:
 
     def _setup_rt(self) -> None:
         cfg = self.cfg
-        setup_rt(
-            self.rt,
-            cpu=cfg.cpu,
-            rt_priority=cfg.rt_priority,
-            switch_interval_s=cfg.switch_interval_s,
-            freeze_gc=cfg.freeze_gc,
-            lock_memory=cfg.lock_memory,
-        )
+        rep = self.rt
+        rep.tid = tid = threading.get_native_id()
+        if cfg.cpu is not None:
+            try:
+                os.sched_setaffinity(tid, {cfg.cpu})
+                rep.cpu = cfg.cpu
+            except (OSError, ValueError, AttributeError) as exc:
+                rep.warnings.append(f"CPU affinity {cfg.cpu} not permitted: {exc}")
+        if cfg.rt_priority is not None:
+            try:
+                os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(cfg.rt_priority))
+                rep.fifo_priority = cfg.rt_priority
+            except (OSError, AttributeError) as exc:
+                rep.warnings.append(
+                    f"SCHED_FIFO priority {cfg.rt_priority} not permitted ({exc}); normal scheduling"
+                )
+        try:  # 1 ns timer slack: matters when not SCHED_FIFO (RT threads have none)
+            if _libc().prctl(_PR_SET_TIMERSLACK, 1, 0, 0, 0) == 0:
+                rep.timer_slack_ns = 1
+        except (OSError, AttributeError):  # pragma: no cover - not Linux
+            pass
+        if cfg.switch_interval_s is not None:
+            self._old_switch = sys.getswitchinterval()
+            sys.setswitchinterval(cfg.switch_interval_s)
+        rep.switch_interval_s = sys.getswitchinterval()
+        if cfg.freeze_gc:
+            self._gc_was_enabled = gc.isenabled()
+            gc.collect()
+            gc.freeze()
+            gc.disable()
+            rep.gc_frozen = True
+        if cfg.lock_memory:
+            # MCL_CURRENT only, after setup: MCL_FUTURE stalls Zenoh 30-60 ms (DESIGN.md).
+            try:
+                if _libc().mlockall(_MCL_CURRENT) != 0:
+                    err = ctypes.get_errno()
+                    rep.warnings.append(f"mlockall(MCL_CURRENT) failed: {os.strerror(err)}")
+                else:
+                    rep.memory_locked = True
+            except (OSError, AttributeError) as exc:  # pragma: no cover
+                rep.warnings.append(f"mlockall not available: {exc}")
+        for w in rep.warnings:
+            log.warning("RT loop: %s", w)
 
     def _teardown_rt(self) -> None:
-        teardown_rt(self.rt)
+        if self.rt.gc_frozen:
+            gc.unfreeze()
+            if self._gc_was_enabled:
+                gc.enable()
+        if self.cfg.switch_interval_s is not None:
+            sys.setswitchinterval(self._old_switch)
+        if self.rt.memory_locked:
+            try:
+                _libc().munlockall()
+            except (OSError, AttributeError):  # pragma: no cover
+                pass
 
     def _warmup(self) -> None:
         """Exercise every code path of a cycle once before the first deadline: the first
@@ -643,39 +906,24 @@ class RTLoop:
         min_sleep = cfg.min_sleep_s
         stop_evt = self._stop_evt
         nap = threading.Event()
-        pacer = self.pacer
-        grace = 0.5 * T
         now = clock.now()
-        for d in self.drivers:
-            d.activate(now)
+        for i in range(self.n):
+            self._t_connect[i] = now
+            self._next_hello[i] = now
+            self._last_state_t[i] = now
         t0 = now + T
         k = 0
         self._started_evt.set()
         while True:
             t_dl = t0 + k * T
-            if pacer is None:
-                # ---- wait for the deadline: always a real sleep (RT throttling), then spin
-                remaining = t_dl - clock.now()
-                if remaining <= spin + min_sleep:
-                    self.short_waits += 1
-                    if remaining > 0.0:  # a real (futex) sleep, never set: the kernel sees a sleep
-                        nap.wait(min_sleep if min_sleep < remaining else remaining)
-                clock.sleep_until(t_dl)
-                now = clock.now()
-                t_exp = t_dl
-            else:
-                # ---- paced by a controller: sleep on its socket until its state arrives,
-                # at most half a period past the expected arrival (then run on our clock)
-                remaining = t_dl + grace - clock.now()
-                if remaining <= min_sleep:
-                    self.short_waits += 1
-                triggered = pacer.wait(remaining)
-                now = clock.now()
-                t_exp = t_dl
-                if triggered:  # the schedule follows the controller
-                    self.paced_cycles += 1
-                    t0 = now - k * T
-                    t_dl = now
+            # ---- wait for the deadline: always a real sleep (RT throttling), then spin
+            remaining = t_dl - clock.now()
+            if remaining <= spin + min_sleep:
+                self.short_waits += 1
+                if remaining > 0.0:  # a real (futex) sleep, never set: the kernel sees a sleep
+                    nap.wait(min_sleep if min_sleep < remaining else remaining)
+            clock.sleep_until(t_dl)
+            now = clock.now()
             if stop_evt.is_set():
                 if not self._stopping:
                     self._begin_stop(now)
@@ -690,7 +938,7 @@ class RTLoop:
             try:
                 end = clock.now()
                 w = self._win.hists
-                w["wake_late"].add(now - t_exp)
+                w["wake_late"].add(now - t_dl)
                 w["compute"].add(end - now)
                 self.cycles += 1
                 k += 1
@@ -727,38 +975,29 @@ class RTLoop:
         clock = self.clock
         n = self.n
         w = self._win.hists
-        # 1. read every driver
-        drivers = self.drivers
-        inp = self.inp
+        # 1. read every controller
         for i in range(n):
-            st = drivers[i].read(now)
-            if st is not None:
-                q = st.q
-                dq = st.dq
-                self._meas_q[i] = q
-                self._meas_dq[i] = dq
-                inp.q[i] = q
-                inp.dq[i] = dq
-            if drivers[i].events:
-                self._driver_events(i, now)
+            self._read(i, now)
         t1 = clock.now()
         # 2. plans
         if not self._stopping:
             self._take_plans(now)
         t2 = clock.now()
         # 3. update
+        inp = self.inp
         out = self.out
         inp.t = t_dl
         status = self.lp.update(inp, out)
         if self.hook is not None:
             self.hook(self.cycles)
         t3 = clock.now()
-        # 4. write
+        # 4. send
         mode = self.mode
-        active = HardwareMode.ACTIVE
+        links = self.links
+        active = LinkMode.ACTIVE
         for i in range(n):
             if mode[i] == active:
-                drivers[i].write(out.q_cmd[i], t_dl)
+                links[i].send_setpoint(out.q_cmd[i], t_dl)
                 self.setpoints += 1
                 d = out.done_seq[i]
                 if d:
@@ -789,51 +1028,143 @@ class RTLoop:
             self.ring_drops += 1
         ring.append(item)
 
-    # ---- per-robot transitions reported by the drivers (rare: may allocate)
-
-    def _driver_events(self, i: int, now: float) -> None:
-        """Act on what robot i's driver reported during its read (then forget the reports)."""
-        events = self.drivers[i].events
-        for kind, a, b in events:
-            if kind == DriverEvent.SYNCED:
-                self.lp.resync(i, self.inp.q[i], self.inp.dq[i])
-                self.resyncs += 1
-                self.mode[i] = HardwareMode.ACTIVE
-                self._waiting[i] = False
-                if self._fault_reported[i]:
-                    self._fault_reported[i] = False
-                    self._event(i, EventKind.RECOVERED, now, Detail.RECOVERED, 0, 0)
-                else:
-                    self._push((OUT_LOG, i, Detail.SYNCED, 0, 0))
-            elif kind == DriverEvent.STOPPED or kind == DriverEvent.REJECTED:
-                self.mode[i] = HardwareMode.STOPPED
-                self.controller_faults += 1
-                self._hold_at_measured(i)
-                self._fault_reported[i] = True
-                code = (
-                    Detail.CONTROLLER_STOPPED
-                    if kind == DriverEvent.STOPPED
-                    else Detail.SETPOINT_REJECTED
-                )
-                self._event(i, EventKind.FAULT, now, code, int(a), int(b))
-            elif kind == DriverEvent.LOST:
-                self.mode[i] = HardwareMode.CONNECTING
-                self.controller_lost += 1
-                self._hold_at_measured(i)
-                self._fault_reported[i] = True
-                self._event(i, EventKind.CONTROLLER_LOST, now, Detail.CONTROLLER_LOST, a, 0)
-            elif kind == DriverEvent.SYNC_TIMEOUT:
-                self._fault_reported[i] = True
-                self.controller_faults += 1
-                self._event(i, EventKind.FAULT, now, Detail.SYNC_TIMEOUT, a, 0)
-            elif kind == DriverEvent.WAIT_REST:
-                self.sync_rest_waits += 1
-                self._push((OUT_LOG, i, Detail.WAIT_REST, a, b))
-            elif kind == DriverEvent.RESET_SENT:
+    def _read(self, i: int, now: float) -> None:
+        link = self.links[i]
+        st = link.poll()
+        mode = self.mode[i]
+        cfg = self.cfg
+        if st is not None:
+            self._last_state_t[i] = now
+            self._meas_q[i] = st.q
+            self._meas_dq[i] = st.dq
+            inp = self.inp
+            inp.q[i] = st.q
+            inp.dq[i] = st.dq
+        if mode == LinkMode.ACTIVE:
+            if st is None:
+                if now - self._last_state_t[i] > cfg.state_timeout_s:
+                    self._lose(i, now)
+                return
+            status = st.status
+            if status != dg.ControllerStatus.OK:
+                if status == dg.ControllerStatus.NOT_CONNECTED:
+                    self._lose(i, now)
+                    return
+                self._stopped(i, now, Detail.CONTROLLER_STOPPED, int(status), int(st.faults))
+            elif st.faults != self._last_faults[i]:
+                new = int(st.faults) & ~self._last_faults[i]
+                self._last_faults[i] = int(st.faults)
+                if new:  # a rejected setpoint: the controller keeps its last accepted one
+                    self._stopped(i, now, Detail.SETPOINT_REJECTED, int(status), new)
+            return
+        if mode == LinkMode.CONNECTING:
+            if (
+                st is None
+                and self._rest_wait[i]
+                and now - self._last_state_t[i] > cfg.state_timeout_s
+            ):
+                # went silent while we waited for rest: a new session from scratch
+                self._rest_wait[i] = False
+                link.forget_session()
+                self._next_hello[i] = now
+            if link.session != 0 and (st is not None or self._rest_wait[i]):
+                st = st if st is not None else link.state
+                if st is None:
+                    return
+                if st.status == dg.ControllerStatus.OK:
+                    dq = st.dq
+                    lim = cfg.sync_rest_dq
+                    if (
+                        abs(dq[0]) <= lim and abs(dq[1]) <= lim and abs(dq[2]) <= lim
+                        and abs(dq[3]) <= lim and abs(dq[4]) <= lim and abs(dq[5]) <= lim
+                    ):  # fmt: skip
+                        self._rest_wait[i] = False
+                        self._activate(i, now, st)
+                        return
+                    if not self._rest_wait[i]:  # session open, robot still moving: wait
+                        self._rest_wait[i] = True
+                        self.sync_rest_waits += 1
+                        self._push((OUT_LOG, i, Detail.WAIT_REST, max(abs(x) for x in dq), lim))
+                elif st.status != dg.ControllerStatus.NOT_CONNECTED:
+                    self._rest_wait[i] = False
+                    self._stopped(i, now, Detail.CONTROLLER_STOPPED, int(st.status), int(st.faults))
+                    return
+                self._check_sync_timeout(i, now)
+                return
+            if now >= self._next_hello[i]:
+                link.send_hello()
+                self._next_hello[i] = now + cfg.hello_retry_s
+            self._check_sync_timeout(i, now)
+            return
+        # STOPPED
+        if st is None:
+            if now - self._last_state_t[i] > cfg.state_timeout_s:
+                self._lose(i, now)
+            return
+        if st.status == dg.ControllerStatus.OK and not st.faults:  # reset: faults cleared
+            self._activate(i, now, st)
+            return
+        if st.status == dg.ControllerStatus.NOT_CONNECTED:
+            self._lose(i, now)
+            return
+        if cfg.auto_reset and now >= self._next_reset[i]:
+            dq = st.dq
+            if max(abs(dq[0]), abs(dq[1]), abs(dq[2]), abs(dq[3]), abs(dq[4]), abs(dq[5])) <= 1e-9:
+                link.send_reset()
+                self._next_reset[i] = now + cfg.auto_reset_interval_s
                 self._push((OUT_LOG, i, Detail.RESET_SENT, 0, 0))
-            elif kind == DriverEvent.PERIOD_MISMATCH:
-                self._push((OUT_LOG, i, Detail.PERIOD_MISMATCH, a, b))
-        events.clear()
+
+    def _check_sync_timeout(self, i: int, now: float) -> None:
+        """One FAULT event when robot i's controller has not synced within sync_timeout_s."""
+        if not self._sync_reported[i] and now - self._t_connect[i] > self.cfg.sync_timeout_s:
+            self._sync_reported[i] = True
+            self._fault_reported[i] = True
+            self.controller_faults += 1
+            self._event(i, EventKind.FAULT, now, Detail.SYNC_TIMEOUT, self.cfg.sync_timeout_s, 0)
+
+    # ---- per-robot transitions (rare: may allocate)
+
+    def _activate(self, i: int, now: float, st: dg.State) -> None:
+        lp = self.lp
+        lp.resync(i, self.inp.q[i], self.inp.dq[i])
+        self.resyncs += 1
+        self.mode[i] = LinkMode.ACTIVE
+        self._last_faults[i] = int(st.faults)
+        self._waiting[i] = False
+        self._sync_reported[i] = True
+        welcome = self.links[i].welcome
+        if welcome is not None and abs(welcome.period_s - self.T) > 1e-9:
+            self._push((OUT_LOG, i, Detail.PERIOD_MISMATCH, welcome.period_s, self.T))
+        if self._fault_reported[i]:
+            self._fault_reported[i] = False
+            self._event(i, EventKind.RECOVERED, now, Detail.RECOVERED, 0, 0)
+        else:
+            self._push((OUT_LOG, i, Detail.SYNCED, 0, 0))
+
+    def _stopped(self, i: int, now: float, code: Detail, a: int, b: int) -> None:
+        self.mode[i] = LinkMode.STOPPED
+        self.controller_faults += 1
+        self._hold_at_measured(i)
+        self._fault_reported[i] = True
+        self._next_reset[i] = now
+        self._event(i, EventKind.FAULT, now, code, a, b)
+
+    def _lose(self, i: int, now: float) -> None:
+        self.mode[i] = LinkMode.CONNECTING
+        self.controller_lost += 1
+        self._hold_at_measured(i)
+        self._fault_reported[i] = True
+        self._sync_reported[i] = True  # lost already reported; no SYNC_TIMEOUT on top
+        self._rest_wait[i] = False
+        # reconnect in a new session: resuming the old one (its STATEs may come back after a
+        # stall) would continue a stream the controller checks against the setpoints sent
+        # before the gap — seen in a soak as a rejected setpoint (VELOCITY|ACCELERATION)
+        self.links[i].forget_session()
+        self._t_connect[i] = now
+        self._next_hello[i] = now
+        self._event(
+            i, EventKind.CONTROLLER_LOST, now, Detail.CONTROLLER_LOST, self.cfg.state_timeout_s, 0
+        )
 
     def _hold_at_measured(self, i: int) -> None:
         """Drop robot i's plan; its commanded state becomes the measured one (hold)."""
@@ -862,7 +1193,7 @@ class RTLoop:
 
     def _apply_plan(self, i: int, msg: PlanMsg, now: float) -> None:
         mode = self.mode[i]
-        if mode != HardwareMode.ACTIVE:
+        if mode != LinkMode.ACTIVE:
             self.plans_refused += 1
             self._push(
                 (
@@ -908,7 +1239,7 @@ class RTLoop:
         mode = self.mode
         for i in range(self.n):
             m = mode[i]
-            if m == HardwareMode.ACTIVE:
+            if m == LinkMode.ACTIVE:
                 ph = out.phase[i]
                 if ph == RobotPhase.MOVING:
                     status = RobotStatus.EXECUTING
@@ -916,7 +1247,7 @@ class RTLoop:
                     status = RobotStatus.FAULT
                 else:
                     status = RobotStatus.IDLE
-            elif m == HardwareMode.STOPPED:
+            elif m == LinkMode.STOPPED:
                 status = RobotStatus.FAULT
             else:
                 status = RobotStatus.DISCONNECTED
@@ -955,15 +1286,14 @@ class RTLoop:
             for i in range(self.n):
                 r = lp.robots[i]
                 dq = lp.dq[i]
-                tmp = self._dq_tmp[i]
-                np.clip(dq, -self._dq_step[i], self._dq_step[i], out=tmp)
-                dq -= tmp
+                np.clip(dq, -self._dq_step[i], self._dq_step[i], out=self._dq_tmp)
+                dq -= self._dq_tmp
                 lp.q[i] += dq * T
                 np.clip(lp.q[i], r.q_min, r.q_max, out=lp.q[i])
                 lp.resync(i, lp.q[i].copy(), dq.copy())
                 self._waiting[i] = False
-                if self.mode[i] == HardwareMode.ACTIVE:
-                    self.drivers[i].write(lp.q[i], now)
+                if self.mode[i] == LinkMode.ACTIVE:
+                    self.links[i].send_setpoint(lp.q[i], now)
                     if report:
                         self._event(i, EventKind.FAULT, now, Detail.LOOP_FAULT, self.loop_errors, 0)
         except Exception as exc2:  # pragma: no cover - last resort
@@ -984,7 +1314,7 @@ class RTLoop:
             return True
         lp = self.lp
         for i in range(self.n):
-            if self.mode[i] == HardwareMode.ACTIVE and float(np.max(np.abs(lp.dq[i]))) > 1e-6:
+            if self.mode[i] == LinkMode.ACTIVE and float(np.max(np.abs(lp.dq[i]))) > 1e-6:
                 return False
         return True
 

@@ -6,16 +6,15 @@ Threads:
   open, so Zenoh's own threads keep normal priority when the loop raises itself to
   SCHED_FIFO;
 * Zenoh's threads run no Python at all: plans and the planner's liveliness queue up in
-  Zenoh channels — the bridge's polled subscriptions (:meth:`Bridge.subscribe_latest`,
-  :meth:`Bridge.poll_liveliness`). Measured: with Python callbacks on Zenoh's threads,
+  Zenoh channels (``FifoChannel``). Measured: with Python callbacks on Zenoh's threads,
   a callback preempted on the shared CPU while holding the GIL stalled the SCHED_FIFO
   loop for up to 16 ms (a watchdog trip); the GIL has no priority inheritance;
 * the asyncio thread (this module), woken by the loop through a pipe right after a
   cycle that produced output (so its GIL bursts fall into the loop's sleep — measured at
   4 ms: wake p99 221 µs with a 5 ms polling task, 4–13 µs phase-locked), and at least
-  every ``drain_interval_s``: polls the plan subscriptions, which decode + validate each
-  plan (:meth:`~.inbox.PlanInbox.check`) and hand it to the robot's latest-value slot, or
-  publishes a PLAN_REJECTED event; drains the loop's
+  every ``drain_interval_s``: polls the plan channels,
+  decodes + validates each plan (:class:`~.rt_loop.PlanInbox`) and hands it to the
+  robot's latest-value slot, or publishes a PLAN_REJECTED event; drains the loop's
   outbound ring and publishes ``robots/<r>/state`` and ``robots/<r>/event``; publishes
   ``telemetry/<name>`` every ``telemetry_interval_s``; holds the liveliness token
   ``alive/<name>``; watches the planner's token; owns the shutdown. Optionally it runs
@@ -41,13 +40,12 @@ Lifecycle (CONVENTIONS.md): ``run()`` opens the bridge with ``async with``, runs
 tasks in an ``asyncio.TaskGroup`` and awaits the stop event; SIGINT / SIGTERM set it
 (a second SIGINT exits at once); shutdown is bounded: the loop decelerates the robots
 and ends, the controllers get BYE, the remaining events are published, the session
-closes; the drivers close their sessions (BYE).
+closes.
 """
 
 from __future__ import annotations
 
 import asyncio
-import functools
 import json
 import logging
 import math
@@ -60,18 +58,19 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+import zenoh
 
 from multiflex_core.protocol import keys
 from multiflex_core.protocol.messages import EventKind, RobotEvent, RobotStateMsg, Telemetry
-from services.common.bridge import Bridge, LivelinessChange, PolledSubscription
+from services.common.bridge import Bridge
 
-from .inbox import PlanRejected
 from .rt_loop import (
     OUT_EVENT,
     OUT_LOG,
     OUT_STATE,
     STAGES,
     LatencyHistogram,
+    PlanRejected,
     RTLoop,
     describe,
 )
@@ -82,7 +81,6 @@ log = logging.getLogger(__name__)
 
 _PLAN_QUEUE = 64
 """Capacity of each robot's plan channel (Zenoh-side queue, polled by the asyncio thread)."""
-_LIVELINESS_QUEUE = 64
 _LOUD_EVENTS = frozenset(
     {EventKind.FAULT, EventKind.CONTROLLER_LOST, EventKind.RECOVERED, EventKind.PLAN_REJECTED}
 )
@@ -172,8 +170,8 @@ class LocalPlannerService:
         self._open_bridge = open_bridge
         self._install_signals = install_signals
         self.names = loop.names
-        self._plan_subs: list[PolledSubscription] = []
-        self._planner_sub: PolledSubscription | None = None
+        self._plan_subs: list[Any] = []
+        self._planner_sub: Any = None
         self._stop: asyncio.Event | None = None
         self._aloop: asyncio.AbstractEventLoop | None = None
         self._signals = 0
@@ -290,33 +288,26 @@ class LocalPlannerService:
             log.warning("asyncio thread: SCHED_FIFO priority %d not permitted (%s)", prio, exc)
 
     def _declare(self, bridge: Bridge) -> None:
-        """Publishers, and the bridge's polled subscriptions (samples queue up in Zenoh
-        channels; no Python callback runs on a Zenoh thread: a Zenoh thread, normal
-        priority on the shared CPU, preempted while holding the GIL would stall the
-        SCHED_FIFO loop). The asyncio thread polls them while the loop sleeps: each plan
-        is decoded and validated there (:meth:`PlanInbox.check`) and put into the robot's
-        slot, or rejected with an event."""
+        """Publishers, and subscribers whose samples queue up in Zenoh (Rust) channels.
+
+        No Python callback runs on a Zenoh thread: a Zenoh thread (normal priority, on
+        the shared CPU) preempted while holding the GIL would stall the SCHED_FIFO loop.
+        The asyncio thread polls the channels (``try_recv``) every ``drain_interval_s``.
+        """
         cell = self.cfg.cell
-        inbox = self.rt.inbox
-        for i, name in enumerate(self.names):
+        session = bridge.session
+        for name in self.names:
             self._state_pubs.append(bridge.publisher(keys.robot_state(cell, name)))
             self._event_pubs.append(
                 bridge.publisher(keys.robot_event(cell, name), must_arrive=True)
             )
             self._plan_subs.append(
-                bridge.subscribe_latest(
-                    keys.robot_plan(cell, name),
-                    inbox.slots[i],
-                    functools.partial(inbox.check, i),
-                    functools.partial(self._on_plan_error, i),
-                    capacity=_PLAN_QUEUE,
+                session.declare_subscriber(
+                    keys.robot_plan(cell, name), zenoh.handlers.FifoChannel(_PLAN_QUEUE)
                 )
             )
-        self._planner_sub = bridge.poll_liveliness(
-            keys.alive(cell, self.cfg.planner_name),
-            self._on_planner_change,
-            history=True,
-            capacity=_LIVELINESS_QUEUE,
+        self._planner_sub = session.liveliness().declare_subscriber(
+            keys.alive(cell, self.cfg.planner_name), zenoh.handlers.FifoChannel(64), history=True
         )
         self._telemetry_pub = bridge.publisher(keys.telemetry(cell, self.cfg.name), express=False)
 
@@ -325,26 +316,31 @@ class LocalPlannerService:
 
         Returns False when it stopped at ``until`` (clock time) with plans maybe pending.
         """
-        now = self.rt.clock.now
-        for sub in self._plan_subs:
-            if not sub.poll(_PLAN_QUEUE, until, now) and now() >= until:
-                return False
-        planner_sub = self._planner_sub
-        if planner_sub is not None:
-            planner_sub.poll(_LIVELINESS_QUEUE)
+        inbox = self.rt.inbox
+        clock = self.rt.clock
+        for i, sub in enumerate(self._plan_subs):
+            for _ in range(_PLAN_QUEUE):
+                if clock.now() >= until:
+                    return False
+                sample = sub.try_recv()
+                if sample is None:
+                    break
+                try:
+                    msg = inbox.check(i, sample.payload.to_bytes())
+                except PlanRejected as rej:
+                    ev = rej.event
+                    self._put(self._event_pubs[i], ev.encode(), "event")
+                    log.info("robot %s: plan seq %d rejected: %s", ev.robot, ev.plan_seq, ev.detail)
+                    continue
+                inbox.slots[i].put(msg)
+        sub = self._planner_sub
+        if sub is not None:
+            for _ in range(64):
+                sample = sub.try_recv()
+                if sample is None:
+                    break
+                self._on_planner_liveliness(sample.kind == zenoh.SampleKind.PUT)
         return True
-
-    def _on_plan_error(self, i: int, exc: Exception) -> None:
-        """A plan sample of robot ``i`` failed :meth:`PlanInbox.check`: publish the rejection."""
-        if not isinstance(exc, PlanRejected):  # check() raises nothing else
-            log.warning("robot %s: plan not handled: %r", self.names[i], exc)
-            return
-        ev = exc.event
-        self._put(self._event_pubs[i], ev.encode(), "event")
-        log.info("robot %s: plan seq %d rejected: %s", ev.robot, ev.plan_seq, ev.detail)
-
-    def _on_planner_change(self, change: LivelinessChange) -> None:
-        self._on_planner_liveliness(change.alive)
 
     def _on_planner_liveliness(self, alive: bool) -> None:
         """Log the planner's presence; a reappearing planner restarts plan numbering."""
@@ -376,7 +372,7 @@ class LocalPlannerService:
                 if not ok:
                     log.error("RT loop thread did not end in time")
                     self.exit_code = 1
-                self.rt.deactivate_drivers()
+                self.rt.close_links()
                 self._undeclare_inputs()
                 self._drain_once(1_000_000)
                 self._finish_telemetry_job()
@@ -613,7 +609,6 @@ class LocalPlannerService:
             "spin_us": self.rt.spin_s * 1e6,
             "robots": list(self.names),
             "modes": [m.name.lower() for m in self.rt.mode],
-            "drivers": self.rt.health(),
             "rt": self.rt.rt.as_dict(),
             "timing_us": {**self.rt.totals(), "io_step": self._io_total.summary_us()},
             "histograms_us": self.rt.totals_bins(),

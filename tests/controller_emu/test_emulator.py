@@ -21,12 +21,12 @@ import pytest
 from controller_emu.controller import ControllerConfig, ControllerLogic, FaultInjection
 from controller_emu.description import DEFAULT_DESCRIPTION, load_plant_params
 from controller_emu.emulator import ControllerEmulator
+from controller_emu.link import ControllerLink
 from multiflex_core.clock import MonotonicClock
 from multiflex_core.errors import ConfigError
 from multiflex_core.plant import PlantParams
 from multiflex_core.protocol import datagram as dg
 from multiflex_core.protocol.datagram import ControllerStatus, Fault
-from services.local_planner.drivers.emu_udp import EmuUdpClient as ControllerLink
 
 pytestmark = pytest.mark.timeout(60)  # a safety net; every loop below is bounded anyway
 

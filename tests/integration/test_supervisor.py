@@ -78,21 +78,15 @@ HANG = textwrap.dedent(
 )
 
 CELL = textwrap.dedent(
-    f"""
+    """
     [cell]
     name = "svt"
-    [grid]
-    origin = [0, 0, 0]
-    size = [1, 1, 1]
-    resolution = 0.1
     [[robots]]
     name = "r1"
-    description = "{REPO / "deploy" / "robots" / "viper650.toml"}"
     [[robots]]
     name = "r2"
-    description = "{REPO / "deploy" / "robots" / "viper650.toml"}"
     """
-)  # a valid cell: the supervisor reads it with multiflex_core.cell
+)
 
 
 @pytest.fixture

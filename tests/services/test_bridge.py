@@ -249,51 +249,21 @@ async def test_liveliness_watch_and_query(pair) -> None:
     assert change == br.LivelinessChange(keys.alive(CELL, "svc_a"), False)
 
 
-async def test_subscribe_latest_is_polled_and_validates_on_the_polling_thread(pair) -> None:
+async def test_subscribe_latest_decodes_on_arrival(pair) -> None:
     hub, peer, _ = pair
     slot: br.LatestSlot[m.PlanMsg] = br.LatestSlot()
     errors: list[Exception] = []
-    threads: list[int] = []
-
-    def decode(data: bytes) -> m.PlanMsg:
-        threads.append(threading.get_ident())
-        return m.PlanMsg.decode(data)
-
-    sub = hub.subscribe_latest(keys.robot_plan(CELL, "r1"), slot, decode, errors.append)
+    hub.subscribe_latest(keys.robot_plan(CELL, "r1"), slot, m.PlanMsg.decode, errors.append)
     pub = peer.publisher(keys.robot_plan(CELL, "r1"))
     await asyncio.sleep(0.3)
     plan = m.PlanMsg("r1", 5, "j1", "t", 0, "RM", np.zeros((3, 6)))
     pub.put(plan.encode())
-    await asyncio.sleep(0.3)
-    assert slot.sequence == 0 and not threads  # nothing runs until polled
-    await _until(lambda: (sub.poll(), slot.sequence >= 1)[1])
-    assert slot.take() == plan and set(threads) == {threading.get_ident()}
+    await _until(lambda: slot.sequence >= 1)
+    assert slot.take() == plan
     pub.put(b"not a plan")
-    await _until(lambda: (sub.poll(), hub.decode_errors == 1)[1])
-    assert isinstance(errors[0], ProtocolError) and sub.errors == 1 and sub.received == 2
+    await _until(lambda: hub.decode_errors == 1)
+    assert isinstance(errors[0], ProtocolError)
     assert slot.take() is None and slot.peek() == plan  # the good value is kept
-    # bounded by a time budget: nothing is started at or after `until`
-    for k in range(3):
-        pub.put(m.PlanMsg("r1", 6 + k, "j1", "t", 0, "RM", np.zeros((3, 6))).encode())
-    await asyncio.sleep(0.3)
-    assert sub.poll(until=0.0, now=lambda: 1.0) is False and sub.received == 2
-    assert sub.poll() is True and sub.received == 5 and slot.take().seq == 8
-    sub.undeclare()
-    assert sub.poll() is True
-
-
-async def test_poll_liveliness_reports_changes_when_polled(pair) -> None:
-    hub, peer, _ = pair
-    seen: list[br.LivelinessChange] = []
-    sub = hub.poll_liveliness(keys.alive(CELL, "svc_b"), seen.append)
-    token = peer.declare_token(keys.alive(CELL, "svc_b"))
-    await asyncio.sleep(0.3)
-    assert not seen
-    await _until(lambda: (sub.poll(), bool(seen))[1])
-    assert seen == [br.LivelinessChange(keys.alive(CELL, "svc_b"), True)]
-    token.undeclare()
-    await _until(lambda: (sub.poll(), len(seen) == 2)[1])
-    assert seen[-1] == br.LivelinessChange(keys.alive(CELL, "svc_b"), False)
 
 
 # -------------------------------------------------------------- many processes

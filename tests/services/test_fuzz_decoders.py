@@ -445,7 +445,7 @@ def test_plan_inbox_rejects_counts_and_accepts_the_next_valid_plan(payloads: lis
 
 
 def test_controller_link_drops_garbage_and_takes_the_next_state() -> None:
-    from services.local_planner.drivers.emu_udp import EmuUdpClient as ControllerLink
+    from controller_emu.link import ControllerLink
 
     rng = np.random.default_rng(3)
     gen = CaseGenerator(rng, DATAGRAMS)

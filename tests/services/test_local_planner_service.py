@@ -27,6 +27,7 @@ import pytest
 
 from controller_emu.controller import ControllerConfig
 from controller_emu.emulator import ControllerEmulator
+from controller_emu.link import ControllerLink
 from multiflex_core.cell import CellConfig, load_cell
 from multiflex_core.clock import MonotonicClock
 from multiflex_core.local_planner import LocalPlanner, LocalPlannerConfig
@@ -44,13 +45,12 @@ from multiflex_core.protocol.messages import (
     Telemetry,
 )
 from services.common import bridge as br
-from services.local_planner.drivers.emu_udp import EmuUdpClient, EmuUdpConfig, EmuUdpDriver
 from services.local_planner.rt_loop import (
     OUT_EVENT,
     OUT_STATE,
     Detail,
-    HardwareMode,
     LatencyHistogram,
+    LinkMode,
     RTLoop,
     RTLoopConfig,
 )
@@ -71,8 +71,8 @@ def cell() -> CellConfig:
 # ------------------------------------------------------------------------- rig
 
 
-class RecordingLink(EmuUdpClient):
-    """A UDP client that remembers its first setpoints with the measured q at the time."""
+class RecordingLink(ControllerLink):
+    """A ControllerLink that remembers its first setpoints with the measured q at the time."""
 
     def __init__(self, port: int, robot: str) -> None:
         super().__init__(port, robot)
@@ -88,8 +88,8 @@ class RecordingLink(EmuUdpClient):
         return super().send_setpoint(q, t)
 
 
-class MutingLink(EmuUdpClient):
-    """A UDP client whose receive path goes deaf while ``muted`` (datagrams read and
+class MutingLink(ControllerLink):
+    """A ControllerLink whose receive path goes deaf while ``muted`` (datagrams read and
     dropped): what the loop sees when the controller's process stalls and its STATEs stop."""
 
     muted = False
@@ -109,7 +109,7 @@ class Rig:
     cell: CellConfig
     loop: RTLoop
     emus: list[ControllerEmulator]
-    links: list[EmuUdpDriver]
+    links: list[ControllerLink]
     items: list[tuple[Any, ...]] = field(default_factory=list)
     seq: int = 0
 
@@ -176,16 +176,9 @@ def _emulator(
     )
 
 
-def _drivers(
-    clients: list[Any], cfg: EmuUdpConfig | None = None, period_s: float = T
-) -> list[EmuUdpDriver]:
-    """One emu_udp driver per client (the loop's hardware interfaces)."""
-    return [EmuUdpDriver(c, period_s, cfg) for c in clients]
-
-
 def _make_loop(
     cell: CellConfig,
-    links: list[EmuUdpDriver],
+    links: list[ControllerLink],
     rt: RTLoopConfig | None = None,
     hook: Callable[[int], None] | None = None,
     initial_q: np.ndarray | None = None,
@@ -211,28 +204,25 @@ def rig(
     watchdog: int = 50,
     rt: RTLoopConfig | None = None,
     hook: Callable[[int], None] | None = None,
-    link_cls: type[EmuUdpClient] = EmuUdpClient,
-    drv: EmuUdpConfig | None = None,
+    link_cls: type[ControllerLink] = ControllerLink,
 ) -> Iterator[Rig]:
     models = cell.build_robots()
     emus = [_emulator(cell, i, models, watchdog).start() for i in range(len(cell.robots))]
-    links: list[EmuUdpDriver] = []
+    links: list[ControllerLink] = []
     loop: RTLoop | None = None
     try:
-        links = _drivers(
-            [link_cls(e.port, r.name) for e, r in zip(emus, cell.robots, strict=True)], drv
-        )
+        links = [link_cls(e.port, r.name) for e, r in zip(emus, cell.robots, strict=True)]
         loop = _make_loop(cell, links, rt, hook)
         loop.start()
         r = Rig(cell, loop, emus, links)
-        r.wait_for(lambda: all(m == HardwareMode.ACTIVE for m in loop.mode), 5.0, "controller sync")
+        r.wait_for(lambda: all(m == LinkMode.ACTIVE for m in loop.mode), 5.0, "controller sync")
         yield r
     finally:
         if loop is not None:
             assert loop.stop(timeout_s=3.0)
             loop.close()
         for link in links:
-            link.deactivate()
+            link.close()
         for e in emus:
             e.stop()
 
@@ -377,14 +367,14 @@ def test_protective_stop_holds_reports_fault_and_recovers_after_reset(cell: Cell
         f = faults[0]
         assert f[3] == seq and f[5] == Detail.CONTROLLER_STOPPED
         assert f[6] == int(ControllerStatus.PROTECTIVE_STOP)
-        assert r.loop.mode[0] == HardwareMode.STOPPED
+        assert r.loop.mode[0] == LinkMode.STOPPED
         assert r.loop.lp.active_seq(0) == 0  # plan dropped
         # the robot holds: the controller brakes to rest, the loop sends nothing to it
         r.wait_for(lambda: np.max(np.abs(r.emus[0].joint_state()[1])) == 0.0, 2.0, "at rest")
-        sent = r.loop.drivers[0].client.counters.sent
+        sent = r.loop.links[0].counters.sent
         q_hold = r.emus[0].joint_state()[0]
         time.sleep(0.1)
-        assert r.loop.drivers[0].client.counters.sent == sent
+        assert r.loop.links[0].counters.sent == sent
         assert np.array_equal(r.emus[0].joint_state()[0], q_hold)
         assert not r.events(0, EventKind.SUBTASK_DONE)
         # a plan for a stopped robot is refused, with an event
@@ -394,10 +384,10 @@ def test_protective_stop_holds_reports_fault_and_recovers_after_reset(cell: Cell
         # operator reset -> resync at the measured state -> RECOVERED, setpoints again
         assert r.emus[0].reset()
         r.wait_for(lambda: r.events(0, EventKind.RECOVERED), 2.0, "RECOVERED")
-        assert r.loop.mode[0] == HardwareMode.ACTIVE
+        assert r.loop.mode[0] == LinkMode.ACTIVE
         rejected = r.emus[0].counters.rejected_limit
         time.sleep(0.1)
-        assert r.loop.drivers[0].client.counters.sent > sent
+        assert r.loop.links[0].counters.sent > sent
         assert r.emus[0].counters.rejected_limit == rejected == 0
         assert r.emus[0].status == ControllerStatus.OK
         assert np.max(np.abs(r.emus[0].joint_state()[0] - q_hold)) < 1e-9  # no jump
@@ -423,19 +413,16 @@ def test_rejected_setpoint_stops_commanding_and_auto_reset_recovers(cell: CellCo
     ]
     loop: RTLoop | None = None
     try:
-        links = _drivers(
-            [EmuUdpClient(e.port, r.name) for e, r in zip(emus, cell.robots, strict=True)],
-            EmuUdpConfig(auto_reset=True),
-        )
-        loop = _make_loop(cell, links)
+        links = [ControllerLink(e.port, r.name) for e, r in zip(emus, cell.robots, strict=True)]
+        loop = _make_loop(cell, links, RTLoopConfig(period_s=T, auto_reset=True))
         loop.start()
         r = Rig(cell, loop, emus, links)
-        r.wait_for(lambda: all(m == HardwareMode.ACTIVE for m in loop.mode), 5.0, "sync")
+        r.wait_for(lambda: all(m == LinkMode.ACTIVE for m in loop.mode), 5.0, "sync")
         seq = r.plan(0, _goal(cell, 0, 15.0))  # joint 1 +15 deg: beyond the controller's +5
         f = r.wait_for(lambda: r.events(0, EventKind.FAULT), 5.0, "FAULT")[0]
         assert f[3] == seq and f[5] == Detail.SETPOINT_REJECTED and f[7] & 1  # JOINT_LIMIT
-        assert loop.mode[0] == HardwareMode.STOPPED and loop.lp.active_seq(0) == 0
-        sent = links[0].client.counters.sent
+        assert loop.mode[0] == LinkMode.STOPPED and loop.lp.active_seq(0) == 0
+        sent = links[0].counters.sent
         # the rejected setpoint, and at most the one already in flight: the emulator's
         # fault report and the loop's next period race across threads (a CI run on the
         # 2-core machine saw the report land after the next send); none once it landed
@@ -446,8 +433,8 @@ def test_rejected_setpoint_stops_commanding_and_auto_reset_recovers(cell: CellCo
         assert emus[0].status == ControllerStatus.OK and not emus[0].faults
         assert emus[0].counters.watchdog_trips == 1
         time.sleep(0.1)
-        assert links[0].client.counters.sent > sent and emus[0].counters.rejected_limit == rejected
-        assert loop.mode[1] == HardwareMode.ACTIVE and emus[1].counters.rejected_limit == 0
+        assert links[0].counters.sent > sent and emus[0].counters.rejected_limit == rejected
+        assert loop.mode[1] == LinkMode.ACTIVE and emus[1].counters.rejected_limit == 0
     finally:
         if loop is not None:
             loop.stop()
@@ -461,33 +448,30 @@ def test_restart_resyncs_without_a_setpoint_jump(cell: CellConfig) -> None:
     emus = [_emulator(cell, i, models, watchdog=50).start() for i in range(2)]
     loops: list[RTLoop] = []
     try:
-        links = _drivers(
-            [EmuUdpClient(e.port, r.name) for e, r in zip(emus, cell.robots, strict=True)]
-        )
+        links = [ControllerLink(e.port, r.name) for e, r in zip(emus, cell.robots, strict=True)]
         a = _make_loop(cell, links, RTLoopConfig(period_s=T, stop_decel_s=0.0))
         loops.append(a)
         a.start()
         ra = Rig(cell, a, emus, links)
-        ra.wait_for(lambda: all(m == HardwareMode.ACTIVE for m in a.mode), 5.0, "sync A")
+        ra.wait_for(lambda: all(m == LinkMode.ACTIVE for m in a.mode), 5.0, "sync A")
         # the next process, built beforehand so that it starts while the robot still brakes:
         # new links, new planner (assuming home until the controller answers)
-        rec = [RecordingLink(e.port, r.name) for e, r in zip(emus, cell.robots, strict=True)]
-        links_b = _drivers(rec)
+        links_b = [RecordingLink(e.port, r.name) for e, r in zip(emus, cell.robots, strict=True)]
         b = _make_loop(cell, links_b, RTLoopConfig(period_s=T, warmup_cycles=2))
         loops.append(b)
         ra.plan(0, _goal(cell, 0, 60.0))
         ra.wait_for(lambda: np.max(np.abs(emus[0].joint_state()[1])) > 1.0, 3.0, "moving fast")
         assert a.stop()  # mid-motion, no deceleration by the loop
-        a.deactivate_drivers()  # BYE: the controller brakes and holds
+        a.close_links()  # BYE: the controller brakes and holds
         b.start()
         rb = Rig(cell, b, emus, links_b)
-        rb.wait_for(lambda: all(m == HardwareMode.ACTIVE for m in b.mode), 5.0, "sync B")
-        rb.wait_for(lambda: len(rec[0].sent) >= 5, 2.0, "setpoints")
+        rb.wait_for(lambda: all(m == LinkMode.ACTIVE for m in b.mode), 5.0, "sync B")
+        rb.wait_for(lambda: len(links_b[0].sent) >= 5, 2.0, "setpoints")
         # the controller answered while the robot still braked: B waited for it to come to
         # rest before taking over (a moving robot would be anchored behind its measured state)
         assert b.counters()["sync_rest_waits"] >= 1
-        assert np.max(np.abs(rec[0].dq_at_first)) <= links_b[0].cfg.sync_rest_dq
-        q_sp, q_meas = rec[0].sent[0]
+        assert np.max(np.abs(links_b[0].dq_at_first)) <= b.cfg.sync_rest_dq
+        q_sp, q_meas = links_b[0].sent[0]
         assert q_meas is not None
         dq_max = models[0].dq_max
         # within one period's motion of the measured position (not the assumed home)
@@ -513,9 +497,9 @@ def test_lost_controller_is_reconnected_in_a_new_session(cell: CellConfig) -> No
     (held) state — checked by the controller against the setpoints before the gap, it was
     rejected (VELOCITY|ACCELERATION). The loop must open a new session and take over only
     once the robot is at rest."""
-    drv = EmuUdpConfig(state_timeout_s=0.06)
-    with rig(cell, watchdog=1000, drv=drv, link_cls=MutingLink) as r:
-        link = r.loop.drivers[0].client
+    rt = RTLoopConfig(period_s=T, state_timeout_s=0.06)
+    with rig(cell, watchdog=1000, rt=rt, link_cls=MutingLink) as r:
+        link = r.loop.links[0]
         assert isinstance(link, MutingLink)
         old_session = link.session
         r.plan(0, _goal(cell, 0, 80.0))
@@ -526,7 +510,7 @@ def test_lost_controller_is_reconnected_in_a_new_session(cell: CellConfig) -> No
         r.wait_for(lambda: r.events(0, EventKind.RECOVERED), 3.0, "RECOVERED")
         assert link.session not in (0, old_session)
         time.sleep(0.1)  # setpoints flow again
-        assert r.loop.mode[0] == HardwareMode.ACTIVE
+        assert r.loop.mode[0] == LinkMode.ACTIVE
         assert r.emus[0].counters.rejected_limit == 0
         assert r.emus[0].status == ControllerStatus.OK and not r.emus[0].faults
         assert not r.events(0, EventKind.FAULT)
@@ -546,8 +530,6 @@ class ScriptedLink:
 
     def __init__(self, port: int, q0: np.ndarray) -> None:
         self.port = port
-        self.host = "scripted"
-        self.robot = f"r{port}"
         self.session = 0
         self.welcome: dg.Welcome | None = None
         self.state: dg.State | None = None
@@ -598,20 +580,21 @@ def test_controller_silent_while_waiting_for_rest_gets_a_new_session(cell: CellC
     q0 = np.array([r.home_q() for r in cell.robots])
     links = [ScriptedLink(1, q0[0]), ScriptedLink(2, q0[1])]
     links[0].dq = (0.5, 0, 0, 0, 0, 0)  # r1 still moving when its controller answers
-    loop = _make_loop(cell, _drivers(links, EmuUdpConfig(state_timeout_s=0.05)))
+    rt = RTLoopConfig(period_s=T, state_timeout_s=0.05)
+    loop = _make_loop(cell, links, rt)  # type: ignore[arg-type]
     loop.start()
     try:
         r = Rig(cell, loop, [], [])  # type: ignore[arg-type]
-        r.wait_for(lambda: loop.mode[1] == HardwareMode.ACTIVE, 3.0, "r2 synced")
+        r.wait_for(lambda: loop.mode[1] == LinkMode.ACTIVE, 3.0, "r2 synced")
         r.wait_for(lambda: loop.counters()["sync_rest_waits"] == 1, 3.0, "r1 waits for rest")
-        assert loop.mode[0] == HardwareMode.CONNECTING and links[0].setpoints == 0
+        assert loop.mode[0] == LinkMode.CONNECTING and links[0].setpoints == 0
         hellos = links[0].hellos
         links[0].silent = True
         r.wait_for(lambda: links[0].forgets >= 1, 2.0, "silent session given up")
         r.wait_for(lambda: links[0].hellos > hellos, 2.0, "a new HELLO")
         links[0].dq = (0.0,) * 6
         links[0].silent = False
-        r.wait_for(lambda: loop.mode[0] == HardwareMode.ACTIVE, 3.0, "r1 synced at rest")
+        r.wait_for(lambda: loop.mode[0] == LinkMode.ACTIVE, 3.0, "r1 synced at rest")
         time.sleep(0.05)
         assert links[0].setpoints > 0
     finally:
@@ -646,26 +629,23 @@ def test_controller_that_never_answers_gets_a_fault_and_syncs_later(cell: CellCo
     port2 = _free_udp_port()
     emu2: ControllerEmulator | None = None
     loop: RTLoop | None = None
-    links: list[EmuUdpDriver] = []
+    links: list[ControllerLink] = []
     try:
-        links = _drivers(
-            [EmuUdpClient(emu1.port, "r1"), EmuUdpClient(port2, "r2")],
-            EmuUdpConfig(sync_timeout_s=0.2),
-        )
-        loop = _make_loop(cell, links)
+        links = [ControllerLink(emu1.port, "r1"), ControllerLink(port2, "r2")]
+        loop = _make_loop(cell, links, RTLoopConfig(period_s=T, sync_timeout_s=0.2))
         loop.start()
         r = Rig(cell, loop, [emu1], links)
         f = r.wait_for(lambda: r.events(1, EventKind.FAULT), 3.0, "sync timeout")
         assert f[0][5] == Detail.SYNC_TIMEOUT
-        assert loop.mode == [HardwareMode.ACTIVE, HardwareMode.CONNECTING]
-        assert links[1].client.counters.sent == 0  # no setpoints for an unsynced robot
+        assert loop.mode == [LinkMode.ACTIVE, LinkMode.CONNECTING]
+        assert links[1].counters.sent == 0  # no setpoints for an unsynced robot
         assert [s[7] for s in r.states(1)][-1] == RobotStatus.DISCONNECTED
         # the controller comes up later on its port: synced, RECOVERED
         emu2 = _emulator(cell, 1, models, watchdog=50, port=port2).start()
         r.wait_for(lambda: r.events(1, EventKind.RECOVERED), 3.0, "RECOVERED")
-        assert loop.mode[1] == HardwareMode.ACTIVE
+        assert loop.mode[1] == LinkMode.ACTIVE
         time.sleep(0.05)
-        assert links[1].client.counters.sent > 0 and emu2.counters.rejected_limit == 0
+        assert links[1].counters.sent > 0 and emu2.counters.rejected_limit == 0
     finally:
         if loop is not None:
             loop.stop()
@@ -716,9 +696,7 @@ def test_service_over_zenoh_plans_events_state_telemetry(cell: CellConfig) -> No
     """The whole shell in-process: a hub session plays the planner."""
     models = cell.build_robots()
     emus = [_emulator(cell, i, models, watchdog=50).start() for i in range(2)]
-    links = _drivers(
-        [EmuUdpClient(e.port, r.name) for e, r in zip(emus, cell.robots, strict=True)]
-    )
+    links = [ControllerLink(e.port, r.name) for e, r in zip(emus, cell.robots, strict=True)]
     hub, hub_port = br.open_hub()
     got: dict[str, list[Any]] = {"event": [], "state": [], "telemetry": [], "alive": []}
     lock = threading.Lock()
@@ -822,11 +800,11 @@ def test_service_over_zenoh_plans_events_state_telemetry(cell: CellConfig) -> No
             s.undeclare()
         hub.close()
         for link in links:
-            link.deactivate()
+            link.close()
         for e in emus:
             e.stop()
     assert not th.is_alive()
     assert result.get("rc") == 0
     assert svc.final_stats["counters"]["cycles"] > 0
     json.dumps(svc.final_stats, default=float)  # JSON-able
-    assert loop.drivers[0].client.session == 0  # BYE sent at shutdown
+    assert loop.links[0].session == 0  # BYE sent at shutdown
