@@ -44,7 +44,11 @@ GOOD = textwrap.dedent(
         if stop.wait(0.1):
             break
     print(name, "bye", flush=True)
-    s.close()
+    # bounded shutdown, as the services do: a session close that waits on peers which
+    # vanished with the supervisor must not keep the process alive
+    closer = threading.Thread(target=s.close, daemon=True)
+    closer.start()
+    closer.join(5.0)
     """
 )
 
